@@ -1,0 +1,5 @@
+import sys
+
+from starfusion.cli import main
+
+sys.exit(main())

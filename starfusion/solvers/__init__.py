@@ -1,0 +1,1 @@
+"""Plate solvers behind one small interface (see ``starfusion.solvers.base``)."""

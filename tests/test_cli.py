@@ -1,0 +1,70 @@
+"""Every CLI command, through the same entry point the console script uses."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from starfusion.cli import main
+from starfusion.reduction import icrs_zenith_from_site
+from starfusion.timeutil import parse_utc_ns
+
+TIME = "2018-07-10T18:21:13Z"
+
+
+def _zenith_args():
+    z = icrs_zenith_from_site(38.9, -77.0, parse_utc_ns(TIME))
+    return ["zenith", "--ra-deg", repr(float(z.ra_deg)), "--dec-deg", repr(float(z.dec_deg)), "--time", TIME]
+
+
+def test_zenith_json(capsys):
+    assert main(_zenith_args() + ["--sigma-arcsec", "1", "--time-sigma-s", "0.01", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["method"] == "rigorous"
+    assert out["latitude_deg"] == pytest.approx(38.9, abs=1e-7)
+    assert out["longitude_deg"] == pytest.approx(-77.0, abs=1e-7)
+    assert 30.0 < out["sigma_north_m"] < 32.0
+    assert len(out["covariance_ne_m2"]) == 2
+
+
+def test_zenith_usno_text(capsys):
+    assert main(_zenith_args() + ["--method", "usno"]) == 0
+    out = capsys.readouterr().out
+    assert "method usno" in out and "latitude" in out
+
+
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["zenith", "--ra-deg", "10", "--dec-deg", "20", "--time", "2018-07-10T18:21:13"], "no time zone"),
+        (["zenith", "--ra-deg", "400", "--dec-deg", "20", "--time", TIME], "RA 400.0"),
+        (["zenith", "--ra-deg", "nan", "--dec-deg", "20", "--time", TIME], "finite"),
+        (["zenith", "--ra-deg", "10", "--dec-deg", "-95", "--time", TIME], "Dec -95.0"),
+        (["zenith", "--ra-deg", "10", "--dec-deg", "20", "--time", TIME, "--sigma-arcsec", "-2"], "sigma_arcsec"),
+    ],
+)
+def test_zenith_bad_input_exits_nonzero(capsys, argv, message):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and message in err
+    assert "Traceback" not in err
+
+
+def test_zenith_outside_iers_table_warns(capsys):
+    assert main(["zenith", "--ra-deg", "10", "--dec-deg", "20", "--time", "2031-01-01T00:00:00Z", "--json"]) == 0
+    captured = capsys.readouterr()
+    assert "warning: " in captured.err and "IERS" in captured.err
+    assert json.loads(captured.out)["eop_source"] == "unknown"
+
+
+def test_demo(capsys):
+    assert main(["demo"]) == 0
+    out = capsys.readouterr().out
+    assert "USNO, Washington DC" in out and "beyond IERS table" in out
+
+
+def test_console_script_runs_as_module():
+    proc = subprocess.run([sys.executable, "-m", "starfusion", "zenith", "--ra-deg", "1", "--dec-deg", "2",
+                           "--time", "2018-07-10T18:21:13"], capture_output=True, text=True)
+    assert proc.returncode == 2 and "no time zone" in proc.stderr
