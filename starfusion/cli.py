@@ -60,6 +60,250 @@ def _cmd_zenith(args) -> int:
     return 0
 
 
+def _floats(text: str, n: tuple[int, ...], what: str) -> tuple[float, ...]:
+    from starfusion.errors import InputError
+
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) not in n:
+        raise InputError(f"{what} {text!r}: pass {' or '.join(map(str, n))} comma-separated numbers")
+    return vals
+
+
+def _add_fix(sub) -> None:
+    p = sub.add_parser(
+        "fix",
+        help="latitude/longitude from a night-sky image (or a CSV manifest of images)",
+        description="Zenith fix: detect stars, plate-solve, reduce the zenith to astronomical latitude and "
+        "longitude with a covariance. Exit status 0 = every frame fixed, 1 = a frame was refused, 2 = bad input.",
+    )
+    p.add_argument("image", nargs="?", help="FITS, PNG or TIFF frame")
+    p.add_argument("--manifest", help="CSV with columns image,utc,focal_px[,cx,cy,up_x,up_y,up_z]; one JSON line per row")
+    p.add_argument("--time", help="mid-exposure UTC with a zone, e.g. 2018-07-10T18:21:13.25Z")
+    p.add_argument("--focal-px", type=float, help="focal length in pixels (focal_mm / pixel_mm)")
+    p.add_argument("--cx", type=float, default=None, help="principal point column (default image centre)")
+    p.add_argument("--cy", type=float, default=None, help="principal point row (default image centre)")
+    p.add_argument("--dist", default=None, help="OpenCV distortion k1,k2,p1,p2[,k3]")
+    p.add_argument("--camera", default=None, help="camera JSON file (see docs/conventions.md); replaces the flags above")
+    p.add_argument("--up", default="0,0,1", help="zenith direction in the camera frame (default 0,0,1: level, looking up)")
+    p.add_argument("--sigma-up-arcsec", type=float, default=0.0, help="1-sigma of the vertical per axis (default 0)")
+    p.add_argument("--time-sigma-s", type=float, default=0.001, help="1-sigma of the time stamp (default 0.001 s)")
+    p.add_argument("--height-m", type=float, default=0.0, help="height above the ellipsoid")
+    p.add_argument("--pressure-hpa", type=float, default=None,
+                   help="air pressure for refraction of the stars (default standard at --height-m; 0 = none)")
+    p.add_argument("--temperature-c", type=float, default=10.0, help="air temperature, deg C (default 10)")
+    p.add_argument("--solver", choices=("tetra3rs", "astrometry"), default="tetra3rs")
+    p.add_argument("--json", action="store_true", help="print JSON (always on with --manifest)")
+    p.set_defaults(func=_cmd_fix)
+
+
+def _fix_options(args):
+    from starfusion.fix import Atmosphere, FixOptions
+
+    if args.pressure_hpa is None:
+        atm = Atmosphere.standard_at_height(args.height_m)
+        atm = Atmosphere(pressure_hpa=atm.pressure_hpa, temperature_C=args.temperature_c)
+    else:
+        atm = Atmosphere(pressure_hpa=args.pressure_hpa, temperature_C=args.temperature_c)
+    return FixOptions(time_sigma_s=args.time_sigma_s, atmosphere=atm)
+
+
+def _camera_for(image_path: str, focal_px, cx, cy, dist, camera_file):
+    from starfusion.camera import CameraModel
+    from starfusion.errors import InputError
+    from starfusion.imageio import read_image
+
+    loaded = read_image(image_path)
+    if camera_file:
+        return loaded, CameraModel.from_file(camera_file)
+    if focal_px is None:
+        raise InputError("no focal length: pass --focal-px F (pixels) or --camera FILE.json")
+    return loaded, CameraModel.from_focal(loaded.width_px, loaded.height_px, focal_px, cx, cy, dist or (0.0,) * 5)
+
+
+def _fix_one(image_path, t_text, focal_px, cx, cy, up_text, dist, args):
+    from starfusion.fix import default_solver, zenith_fix
+    from starfusion.timeutil import parse_utc_ns
+
+    import time as _time
+
+    t0 = _time.perf_counter()
+    t_ns = parse_utc_ns(t_text)
+    up = _floats(up_text, (3,), "--up")
+    loaded, cam = _camera_for(image_path, focal_px, cx, cy, dist, args.camera)
+    fix = zenith_fix(
+        loaded, t_ns, cam, up_cam=up,
+        sigma_up_arcsec=args.sigma_up_arcsec, height_m=args.height_m, solver=default_solver(args.solver),
+        options=_fix_options(args),
+    )
+    out = fix.to_dict()
+    out["solve_time_ms"] = (_time.perf_counter() - t0) * 1e3  # from the file, decode included
+    return out
+
+
+def _cmd_fix(args) -> int:
+    from starfusion.errors import InputError
+
+    if args.manifest:
+        if args.image:
+            raise InputError("pass either IMAGE or --manifest FILE.csv, not both")
+        return _cmd_fix_manifest(args)
+    if not args.image or not args.time:
+        raise InputError("pass IMAGE --time UTC --focal-px F (or --manifest FILE.csv)")
+    dist = _floats(args.dist, (4, 5), "--dist") if args.dist else None
+    out = {"image": args.image, **_fix_one(args.image, args.time, args.focal_px, args.cx, args.cy, args.up, dist, args)}
+    if args.json:
+        print(json.dumps(out))
+    elif out["status"] == "ok":
+        print(f"latitude  {out['latitude_deg']:+.7f} deg (astronomical)   1-sigma {out['sigma_north_m']:.1f} m north")
+        print(f"longitude {out['longitude_deg']:+.7f} deg (east positive) 1-sigma {out['sigma_east_m']:.1f} m east")
+        print(f"{out['stars_matched']} of {out['stars_detected']} stars matched ({out['solver']}), "
+              f"fit {out['plate_rmse_arcsec']:.2f}\" RMS, {out['solve_time_ms']:.0f} ms")
+    else:
+        print(f"refused: {out['reason']}")
+    return 0 if out["status"] == "ok" else 1
+
+
+MANIFEST_COLUMNS = ("image", "utc", "focal_px")
+MANIFEST_OUTPUT = ("status", "reason", "latitude_deg", "longitude_deg", "sigma_north_m", "sigma_east_m",
+                   "stars_detected", "stars_matched", "solve_time_ms")
+
+
+def _cmd_fix_manifest(args) -> int:
+    import csv
+    from pathlib import Path
+
+    from starfusion.errors import InputError, StarfusionError
+
+    path = Path(args.manifest)
+    try:
+        rows = list(csv.DictReader(path.open(newline="")))
+    except OSError as exc:
+        raise InputError(f"manifest {path}: cannot read it ({exc.strerror})") from exc
+    if not rows:
+        raise InputError(f"manifest {path}: no rows; columns are image,utc,focal_px[,cx,cy,up_x,up_y,up_z]")
+    missing = [c for c in MANIFEST_COLUMNS if c not in rows[0]]
+    if missing:
+        raise InputError(f"manifest {path}: missing column(s) {', '.join(missing)}; need image,utc,focal_px")
+    worst = 0
+    for i, row in enumerate(rows, start=2):
+        image = (row.get("image") or "").strip()
+        image_path = str((path.parent / image) if not Path(image).is_absolute() else Path(image))
+        try:
+            def opt(name):
+                v = (row.get(name) or "").strip()
+                return float(v) if v else None
+
+            up = [opt(k) for k in ("up_x", "up_y", "up_z")]
+            up_text = args.up if all(v is None for v in up) else ",".join(str(v) for v in up)
+            focal = opt("focal_px")
+            out = _fix_one(image_path, (row.get("utc") or "").strip(), focal, opt("cx"), opt("cy"), up_text, None, args)
+        except (StarfusionError, ValueError) as exc:
+            out = {"status": "refused", "reason": f"manifest line {i}: {exc}"}
+        record = {"image": image, **{k: None for k in MANIFEST_OUTPUT}, **out}
+        print(json.dumps(record), flush=True)
+        worst = max(worst, 0 if record["status"] == "ok" else 1)
+    return worst
+
+
+def _add_calibrate(sub) -> None:
+    p = sub.add_parser(
+        "calibrate",
+        help="refine focal length, distortion and principal point from several solved frames",
+        description="Joint fit of one camera model to several frames (a CSV manifest with columns "
+        "image,utc and optionally up_x,up_y,up_z). Frames at different attitudes separate focal length "
+        "from distortion.",
+    )
+    p.add_argument("--manifest", required=True, help="CSV with columns image,utc[,up_x,up_y,up_z]")
+    p.add_argument("--focal-px", type=float, default=None, help="starting focal length in pixels")
+    p.add_argument("--camera", default=None, help="starting camera JSON file (instead of --focal-px)")
+    p.add_argument("--fit", default="focal,k1,pp", help="terms to fit: focal,k1,k2,pp (default focal,k1,pp)")
+    p.add_argument("-o", "--output", required=True, help="camera JSON file to write")
+    p.add_argument("--solver", choices=("tetra3rs", "astrometry"), default="tetra3rs")
+    p.set_defaults(func=_cmd_calibrate)
+
+
+def _cmd_calibrate(args) -> int:
+    import csv
+    from pathlib import Path
+
+    from starfusion.calibrate import CalibrationFrame, calibrate_camera
+    from starfusion.detect import detect_stars
+    from starfusion.errors import InputError
+    from starfusion.fix import default_solver
+    from starfusion.timeutil import parse_utc_ns
+
+    terms = {"focal": ("focal_scale",), "k1": ("k1",), "k2": ("k2",), "pp": ("cx_px", "cy_px")}
+    fit = []
+    for t in args.fit.split(","):
+        if t.strip() not in terms:
+            raise InputError(f"--fit term {t!r} is unknown: pass a comma list of focal,k1,k2,pp")
+        fit.extend(terms[t.strip()])
+    path = Path(args.manifest)
+    try:
+        rows = list(csv.DictReader(path.open(newline="")))
+    except OSError as exc:
+        raise InputError(f"manifest {path}: cannot read it ({exc.strerror})") from exc
+    if not rows or "image" not in rows[0] or "utc" not in rows[0]:
+        raise InputError(f"manifest {path}: needs columns image,utc[,up_x,up_y,up_z] and at least one row")
+    frames, camera = [], None
+    for i, row in enumerate(rows, start=2):
+        image = row["image"].strip()
+        image_path = str(path.parent / image) if not Path(image).is_absolute() else image
+        loaded, cam = _camera_for(image_path, args.focal_px, None, None, None, args.camera)
+        if camera is not None and (cam.width_px, cam.height_px) != (camera.width_px, camera.height_px):
+            raise InputError(f"manifest line {i}: {image} is {cam.width_px}x{cam.height_px}, the others are not")
+        camera = cam
+        up = tuple(float(row[k]) if (row.get(k) or "").strip() else d for k, d in (("up_x", 0.0), ("up_y", 0.0), ("up_z", 1.0)))
+        stars = detect_stars(loaded.pixels, saturation_adu=loaded.saturation_adu)
+        frames.append(CalibrationFrame(stars, parse_utc_ns(row["utc"].strip()), up))
+    cal = calibrate_camera(frames, camera, default_solver(args.solver), fit=tuple(fit))
+    Path(args.output).write_text(json.dumps(cal.camera.to_dict(), indent=2) + "\n")
+    c = cal.camera
+    print(f"{cal.frames_used} frames, {cal.stars_used} stars; residual {cal.rms_before_arcsec:.2f}\" -> {cal.rms_after_arcsec:.2f}\" RMS")
+    print(f"fx = fy = {c.fx_px:.3f} px, cx = {c.cx_px:.2f}, cy = {c.cy_px:.2f}, k1 = {c.dist_coeffs[0]:+.5f}, k2 = {c.dist_coeffs[1]:+.5f}")
+    print("1-sigma: " + ", ".join(f"{k} {v:.3g}" for k, v in cal.sigma.items()))
+    for r in cal.frames_refused:
+        print(f"refused {r}")
+    print(f"wrote {args.output}")
+    return 0
+
+
+def _add_solver_db(sub) -> None:
+    p = sub.add_parser(
+        "solver-db",
+        help="build (or rebuild) the tetra3rs star-pattern database from the bundled Gaia catalogue",
+        description="The tetra3rs solver builds its database on first use; this command builds it ahead "
+        "of time (e.g. before a flight) or rebuilds it with --force.",
+    )
+    p.add_argument("--fov-min-deg", type=float, default=10.0, help="smallest horizontal field of view (default 10)")
+    p.add_argument("--fov-max-deg", type=float, default=40.0, help="largest horizontal field of view (default 40)")
+    p.add_argument("--epoch-jyear", type=float, default=None, help="epoch of the star positions (default: this year)")
+    p.add_argument("--output", default=None, help="database file (default: the cache the solver uses)")
+    p.add_argument("--force", action="store_true", help="rebuild even if the file exists")
+    p.set_defaults(func=_cmd_solver_db)
+
+
+def _cmd_solver_db(args) -> int:
+    import datetime as dt
+
+    from starfusion.catalog import load_catalog
+    from starfusion.solvers.tetra3 import build_tetra3_database, database_epoch_jyear, default_database_path
+
+    epoch = args.epoch_jyear
+    if epoch is None:
+        now = dt.datetime.now(dt.timezone.utc)  # only picks the default epoch, never a measurement time
+        epoch = now.year + (now.timetuple().tm_yday - 0.5) / 365.25
+    db_epoch = database_epoch_jyear(epoch, load_catalog())
+    path = args.output or default_database_path(args.fov_min_deg, args.fov_max_deg, db_epoch, None)
+    info = build_tetra3_database(args.fov_min_deg, args.fov_max_deg, db_epoch, path, force=args.force)
+    print(f"{info.path}: {info.num_stars} stars to mag {info.star_max_magnitude:.2f}, {info.num_patterns} patterns, "
+          f"{info.size_bytes / 1e6:.1f} MB, epoch {db_epoch:.1f}")
+    return 0
+
+
 def _add_demo(sub) -> None:
     p = sub.add_parser("demo", help="run the built-in demonstration")
     p.set_defaults(func=_cmd_demo)
@@ -72,7 +316,7 @@ def _cmd_demo(args) -> int:
     return 0
 
 
-COMMANDS: tuple[Callable, ...] = (_add_zenith, _add_demo)
+COMMANDS: tuple[Callable, ...] = (_add_zenith, _add_fix, _add_calibrate, _add_solver_db, _add_demo)
 
 
 def build_parser() -> argparse.ArgumentParser:

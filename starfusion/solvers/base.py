@@ -28,10 +28,12 @@ class PlateSolution:
     status: "ok" or "refused"; reason says why when refused.
     icrs_R_cam: 3x3 rotation mapping camera-frame vectors to ICRS.
     camera: the camera model after any refit (focal length, distortion).
-    matched_star_index / matched_catalog_index: pairs of detected star and
-    catalogue entry used in the final fit.
+    matched_star_index / matched_catalog_index: pairs of detected star (row of
+    the StarList) and catalogue entry (row of ``starfusion.catalog.load_catalog()``)
+    used in the final fit, outliers excluded.
     matched_ra_deg / matched_dec_deg: catalogue ICRS position of each match at the epoch.
     residuals_arcsec: per-match angular residual after the fit.
+    solve_time_ms: wall time of ``solve`` (identification + refit).
     attitude_cov_rad2: 3x3 covariance of a small rotation error (camera frame):
     icrs_R_cam_true = icrs_R_cam @ Exp(dtheta), cov(dtheta); scaled by the
     fitted residual variance.
@@ -124,6 +126,8 @@ def plate_solution_from_matches(
     # distortion and pointing error) of the boresight.
     half_diag_deg = float(np.degrees(np.arctan(0.5 * np.hypot(camera.width_px, camera.height_px) / camera.fx_px)))
     field = cat.cone(icrs_R_cam0[:, 2], half_diag_deg + 0.5)
+    # Association sees every field star, so a detection finds its own star and
+    # blends are seen; only ``precise`` stars (known motion) enter the fit.
     # field is sorted: locate the solver's rows in it, drop those outside.
     at = np.clip(np.searchsorted(field, catalog_rows), 0, max(len(field) - 1, 0))
     keep = (field[at] == catalog_rows) if len(field) else np.zeros(len(catalog_rows), dtype=bool)
@@ -138,6 +142,7 @@ def plate_solution_from_matches(
             initial_pairs=pairs,
             catalog_mag=cat.mag_g[field],
             options=options,
+            fit_rows=cat.catalog.precise[field],
         )
     except RefitError as exc:
         return refused(solver, f"refit failed: {exc}", (time.perf_counter() - t0) * 1e3)

@@ -1,0 +1,392 @@
+"""Zenith fix from one frame: image + UTC + vertical reference -> latitude, longitude, covariance.
+
+Data flow (docs/conventions.md for frames):
+
+    image -> stars (starfusion.detect) -> plate solution (starfusion.solvers)
+          -> final fit in the apparent frame of date, with refraction toward up_cam
+          -> ICRS direction of the zenith -> site (starfusion.reduction)
+
+Why a final fit here: the solvers fit ``icrs_R_cam`` against astrometric
+catalogue directions, but the camera sees apparent, refracted ones. Annual
+aberration (20") is conformal, so a solver absorbs it into the focal length,
+which is exact only at the boresight; refraction (58" tan z toward the
+zenith) is not a rotation at all. Fitting the matched stars against their
+geocentric apparent (CIRS) places, refracted toward the measured vertical,
+makes the camera-to-sky map a true rotation everywhere in the field, so a
+tilted camera's zenith (off the boresight) is as good as a level one's.
+
+A frame that cannot be solved, or whose solution fails the checks below, is
+refused with a reason; it is never guessed.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+import erfa
+import numpy as np
+
+from starfusion.camera import CameraModel
+from starfusion.errors import InputError
+from starfusion.reduction import ARCSEC_TO_RAD, site_from_icrs_zenith
+from starfusion.solvers.base import PlateSolution, PlateSolver
+from starfusion.stars import StarList
+from starfusion.timeutil import as_utc_ns_array, astropy_time_from_utc_ns
+
+RAD_TO_ARCSEC = 1.0 / ARCSEC_TO_RAD
+
+
+@dataclass(frozen=True)
+class Atmosphere:
+    """Air at the camera, for refraction of the stars used (not of the zenith, which has none).
+
+    pressure_hpa = 0 turns refraction off (e.g. for planetarium renders).
+    """
+
+    pressure_hpa: float = 1013.25
+    temperature_C: float = 10.0
+    relative_humidity: float = 0.5
+    wavelength_um: float = 0.6
+
+    def __post_init__(self) -> None:
+        if not (0.0 <= self.pressure_hpa <= 1200.0):
+            raise InputError(f"pressure {self.pressure_hpa} hPa: pass 0 (no refraction) to 1200 hPa")
+        if not (-90.0 <= self.temperature_C <= 60.0):
+            raise InputError(f"temperature {self.temperature_C} C: pass degrees Celsius in [-90, 60]")
+        if not (0.0 <= self.relative_humidity <= 1.0):
+            raise InputError(f"relative humidity {self.relative_humidity}: pass a fraction in [0, 1]")
+        if not (0.3 <= self.wavelength_um <= 2.5):
+            raise InputError(f"wavelength {self.wavelength_um} um: pass micrometres in [0.3, 2.5]")
+
+    @classmethod
+    def standard_at_height(cls, height_m: float) -> "Atmosphere":
+        """Standard atmosphere pressure for a height (8.4 km scale height), 10 C."""
+        return cls(pressure_hpa=1013.25 * float(np.exp(-max(height_m, 0.0) / 8434.5)))
+
+
+@dataclass(frozen=True)
+class FixOptions:
+    """Checks and models of the fix.
+
+    min_stars_matched: fewer matched stars are refused. max_rmse_arcsec: a
+    worse final fit is refused (a wrong focal length or a bad match shows
+    here). max_focal_change: the fit may refine the given focal length
+    (aberration, refraction, temperature) but a larger relative change means
+    the camera model is wrong and the frame is refused. max_zenith_sigma_arcsec: refuse fixes whose zenith direction is
+    worse than this (1-sigma, per axis). time_sigma_s: clock uncertainty of
+    the mid-exposure stamp.
+    """
+
+    min_stars_matched: int = 10
+    max_focal_change: float = 0.02
+    max_rmse_arcsec: float = 15.0
+    max_zenith_sigma_arcsec: float = 30.0
+    time_sigma_s: float = 0.001
+    atmosphere: Atmosphere = field(default_factory=Atmosphere)
+
+
+@dataclass(frozen=True)
+class ZenithFix:
+    """One frame's fix. Latitude/longitude are astronomical (docs/conventions.md).
+
+    status "ok" or "refused" (then ``reason`` says why and the numbers are NaN).
+    covariance_ne_m2: north/east covariance from the plate solution, the
+    vertical's sigma, the clock sigma and UT1-UTC. zenith_ra_deg/dec_deg:
+    astrometric ICRS direction of the zenith. solve_time_ms: image decode to fix.
+    """
+
+    status: str
+    reason: str
+    t_utc_ns: int
+    latitude_deg: float = float("nan")
+    longitude_deg: float = float("nan")
+    covariance_ne_m2: np.ndarray = field(default_factory=lambda: np.full((2, 2), np.nan))
+    zenith_ra_deg: float = float("nan")
+    zenith_dec_deg: float = float("nan")
+    zenith_sigma_arcsec: float = float("nan")
+    stars_detected: int = 0
+    stars_matched: int = 0
+    plate_rmse_arcsec: float = float("nan")
+    solver: str = ""
+    eop_source: str = ""
+    solve_time_ms: float = float("nan")
+    plate: PlateSolution | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    @property
+    def sigma_north_m(self) -> float:
+        return float(np.sqrt(self.covariance_ne_m2[0, 0]))
+
+    @property
+    def sigma_east_m(self) -> float:
+        return float(np.sqrt(self.covariance_ne_m2[1, 1]))
+
+    def to_dict(self) -> dict:
+        def num(v):
+            return None if not np.isfinite(v) else float(v)
+
+        return {
+            "status": self.status,
+            "reason": self.reason,
+            "t_utc_ns": int(self.t_utc_ns),
+            "latitude_deg": num(self.latitude_deg),
+            "longitude_deg": num(self.longitude_deg),
+            "latitude_kind": "astronomical",
+            "sigma_north_m": num(self.sigma_north_m),
+            "sigma_east_m": num(self.sigma_east_m),
+            "covariance_ne_m2": None if not self.ok else np.asarray(self.covariance_ne_m2).tolist(),
+            "zenith_ra_deg": num(self.zenith_ra_deg),
+            "zenith_dec_deg": num(self.zenith_dec_deg),
+            "stars_detected": int(self.stars_detected),
+            "stars_matched": int(self.stars_matched),
+            "plate_rmse_arcsec": num(self.plate_rmse_arcsec),
+            "solver": self.solver,
+            "eop_source": self.eop_source,
+            "solve_time_ms": num(self.solve_time_ms),
+        }
+
+
+def _refused(reason: str, t_utc_ns: int, t0: float, **kw) -> ZenithFix:
+    return ZenithFix(status="refused", reason=reason, t_utc_ns=int(t_utc_ns), solve_time_ms=(time.perf_counter() - t0) * 1e3, **kw)
+
+
+def validate_up_cam(up_cam) -> np.ndarray:
+    u = np.asarray(up_cam, dtype=np.float64).reshape(-1)
+    if u.shape != (3,) or not np.all(np.isfinite(u)):
+        raise InputError(f"up_cam {up_cam!r}: pass three finite numbers, the zenith direction in the camera frame")
+    norm = float(np.linalg.norm(u))
+    if norm < 1e-6:
+        raise InputError("up_cam is the zero vector: pass the zenith direction in the camera frame, e.g. 0,0,1")
+    return u / norm
+
+
+def _unit(ra_rad, dec_rad) -> np.ndarray:
+    c = np.cos(dec_rad)
+    return np.stack((c * np.cos(ra_rad), c * np.sin(ra_rad), np.sin(dec_rad)), axis=-1)
+
+
+def _radec(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return np.arctan2(v[..., 1], v[..., 0]) % (2 * np.pi), np.arcsin(np.clip(v[..., 2], -1.0, 1.0))
+
+
+def _apparent_context(t_utc_ns: int):
+    """Geocentric apparent-place parameters (ERFA ``astrom``) for one instant."""
+    t = astropy_time_from_utc_ns(int(t_utc_ns))
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=erfa.ErfaWarning)
+        tai1, tai2 = erfa.utctai(t.jd1, t.jd2)
+    tt1, tt2 = erfa.taitt(tai1, tai2)
+    astrom, _ = erfa.apci13(tt1, tt2)
+    return astrom
+
+
+def _refract_toward(v_cam: np.ndarray, up_cam: np.ndarray, refa: float, refb: float) -> np.ndarray:
+    """Unrefracted camera-frame directions -> observed ones (lifted toward the zenith).
+
+    ERFA's model dZ = A tan Z + B tan^3 Z is in the observed zenith distance;
+    two fixed-point steps from the true one are far below a milliarcsecond.
+    """
+    cos_z = np.clip(v_cam @ up_cam, -1.0, 1.0)
+    z_true = np.arccos(cos_z)
+    z_obs = z_true
+    for _ in range(2):
+        t = np.tan(np.minimum(z_obs, np.radians(80.0)))
+        z_obs = z_true - (refa * t + refb * t**3)
+    toward = up_cam[None, :] - cos_z[:, None] * v_cam
+    norm = np.linalg.norm(toward, axis=1, keepdims=True)
+    toward = np.divide(toward, norm, out=np.zeros_like(toward), where=norm > 1e-12)
+    lift = (z_true - z_obs)[:, None]
+    return v_cam * np.cos(lift) + toward * np.sin(lift)
+
+
+def _ne_basis(z: np.ndarray) -> np.ndarray:
+    """(3, 2) north and east unit vectors on the sky at direction z (pole of the frame as north)."""
+    east = np.cross([0.0, 0.0, 1.0], z)
+    n = np.linalg.norm(east)
+    east = east / n if n > 1e-9 else np.array([0.0, 1.0, 0.0])
+    north = np.cross(z, east)
+    return np.column_stack((north, east))
+
+
+def observed_directions(plate: PlateSolution, t_utc_ns: int, up_cam: np.ndarray, atmosphere: Atmosphere):
+    """Matched catalogue stars as the camera sees them, in the geocentric apparent frame (CIRS).
+
+    Returns (dirs (n, 3) in CIRS, refracted toward the zenith given by
+    ``up_cam``; the solver's attitude rotated into CIRS as a starting
+    ``cirs_R_cam``; ERFA's ``astrom`` for going back to ICRS).
+    """
+    astrom = _apparent_context(t_utc_ns)
+    zeros = np.zeros(plate.stars_matched)
+    ri, di = erfa.atciq(np.radians(plate.matched_ra_deg), np.radians(plate.matched_dec_deg), zeros, zeros, zeros, zeros, astrom)
+    dirs_cirs = _unit(ri, di)
+    cirs_R_cam = astrom["bpn"] @ plate.icrs_R_cam  # solver's attitude as a start (aberration < 21")
+    if atmosphere.pressure_hpa > 0:
+        refa, refb = erfa.refco(atmosphere.pressure_hpa, atmosphere.temperature_C, atmosphere.relative_humidity,
+                                atmosphere.wavelength_um)
+        # Refraction from the solver's attitude: its error (< 21") changes the
+        # refraction by < 0.01", so one pass is enough.
+        dirs_cirs = _refract_toward(dirs_cirs @ cirs_R_cam, up_cam, refa, refb) @ cirs_R_cam.T
+    return dirs_cirs, cirs_R_cam, astrom
+
+
+def fix_from_plate(
+    plate: PlateSolution,
+    stars: StarList,
+    t_utc_ns: int,
+    camera: CameraModel,
+    *,
+    up_cam=(0.0, 0.0, 1.0),
+    sigma_up_arcsec: float = 0.0,
+    height_m: float = 0.0,
+    options: FixOptions = FixOptions(),
+    t0: float | None = None,
+) -> ZenithFix:
+    """The fix from a plate solution: apparent-place refit, zenith, reduction, covariance."""
+    from starfusion.solvers.refit import RefitError, RefitOptions, fit_matched_stars
+
+    t0 = time.perf_counter() if t0 is None else t0
+    up = validate_up_cam(up_cam)
+    if not np.isfinite(sigma_up_arcsec) or sigma_up_arcsec < 0:
+        raise InputError(f"sigma_up_arcsec={sigma_up_arcsec}: pass a non-negative 1-sigma in arcseconds")
+    common = dict(stars_detected=len(stars), solver=plate.solver, plate=plate)
+    if not plate.ok:
+        return _refused(f"plate solve refused: {plate.reason}", t_utc_ns, t0, **common)
+    if plate.stars_matched < options.min_stars_matched:
+        return _refused(
+            f"only {plate.stars_matched} stars matched (need {options.min_stars_matched})", t_utc_ns, t0,
+            stars_matched=plate.stars_matched, **common,
+        )
+
+    observed_cirs, cirs_R_cam, astrom = observed_directions(plate, t_utc_ns, up, options.atmosphere)
+    idx = plate.matched_star_index
+    xy = stars.xy_px[idx]
+    sig = stars.sigma_px[idx]
+    refit = RefitOptions(fit_focal=True, fit_k1="k1" in plate.fitted_parameters, fit_k2="k2" in plate.fitted_parameters)
+    try:
+        fit = fit_matched_stars(xy, sig, observed_cirs, plate.camera, cirs_R_cam, options=refit)
+    except RefitError as exc:
+        return _refused(f"apparent-place refit failed: {exc}", t_utc_ns, t0, **common)
+    cirs_R_cam = fit.ref_R_cam
+
+    res = fit.residuals_px[fit.inlier]
+    rmse_arcsec = float(np.sqrt(np.mean(np.sum(res**2, axis=1))) / fit.camera.fx_px * RAD_TO_ARCSEC)
+    n_used = int(np.count_nonzero(fit.inlier))
+    common.update(stars_matched=n_used, plate_rmse_arcsec=rmse_arcsec)
+    if n_used < options.min_stars_matched:
+        return _refused(f"only {n_used} stars survive the final fit (need {options.min_stars_matched})", t_utc_ns, t0, **common)
+    focal_change = fit.camera.fx_px / camera.fx_px - 1.0
+    if abs(focal_change) > options.max_focal_change:
+        return _refused(
+            f"the stars fit a focal length of {fit.camera.fx_px:.1f} px, {100 * focal_change:+.1f}% from the given "
+            f"{camera.fx_px:.1f} px: pass the right focal length (or run starfusion calibrate)", t_utc_ns, t0, **common,
+        )
+    if rmse_arcsec > options.max_rmse_arcsec:
+        return _refused(
+            f"final fit residual {rmse_arcsec:.1f}\" RMS exceeds {options.max_rmse_arcsec}\": wrong focal length, "
+            "strong uncorrected distortion or a false match", t_utc_ns, t0, **common,
+        )
+
+    zen_cirs = cirs_R_cam @ up
+    # covariance of the zenith direction: attitude (camera frame, right-multiplied) and the vertical
+    ux = np.array([[0.0, -up[2], up[1]], [up[2], 0.0, -up[0]], [-up[1], up[0], 0.0]])
+    p_att = fit.cov[:3, :3]
+    cov_cam = ux @ p_att @ ux.T + (sigma_up_arcsec * ARCSEC_TO_RAD) ** 2 * (np.eye(3) - np.outer(up, up))
+    basis = _ne_basis(zen_cirs)
+    cov_ne_arcsec2 = basis.T @ (cirs_R_cam @ cov_cam @ cirs_R_cam.T) @ basis * RAD_TO_ARCSEC**2
+    zenith_sigma = float(np.sqrt(np.max(np.linalg.eigvalsh(cov_ne_arcsec2))))
+    if zenith_sigma > options.max_zenith_sigma_arcsec:
+        return _refused(
+            f"zenith direction 1-sigma {zenith_sigma:.1f}\" exceeds {options.max_zenith_sigma_arcsec}\"", t_utc_ns, t0, **common
+        )
+    rz, dz = _radec(zen_cirs)
+    rc, dc = erfa.aticq(rz, dz, astrom)  # astrometric ICRS of the point seen at the zenith
+    pos = site_from_icrs_zenith(
+        float(np.degrees(rc) % 360.0), float(np.degrees(dc)), int(t_utc_ns), cov_ne_arcsec2=cov_ne_arcsec2,
+        time_sigma_s=options.time_sigma_s, height_m=height_m,
+    )
+    return ZenithFix(
+        status="ok",
+        reason="",
+        t_utc_ns=int(t_utc_ns),
+        latitude_deg=float(pos.latitude_deg),
+        longitude_deg=float(pos.longitude_deg),
+        covariance_ne_m2=np.asarray(pos.covariance_ne_m2),
+        zenith_ra_deg=float(np.degrees(rc) % 360.0),
+        zenith_dec_deg=float(np.degrees(dc)),
+        zenith_sigma_arcsec=zenith_sigma,
+        eop_source=str(pos.eop_source),
+        solve_time_ms=(time.perf_counter() - t0) * 1e3,
+        **common,
+    )
+
+
+def zenith_fix(
+    image: "np.ndarray | LoadedImage | str | Path | IO[bytes] | bytes",
+    t_utc_ns: int,
+    camera: CameraModel,
+    *,
+    up_cam=(0.0, 0.0, 1.0),
+    sigma_up_arcsec: float = 0.0,
+    height_m: float = 0.0,
+    solver: PlateSolver | None = None,
+    options: FixOptions = FixOptions(),
+) -> ZenithFix:
+    """Fix from one frame. ``image``: a 2-D array (ADU), a ``LoadedImage`` or a FITS/PNG/TIFF file, path or bytes.
+
+    t_utc_ns: mid-exposure, integer ns of POSIX UTC. camera: intrinsics
+    (docs/conventions.md); its size must match the image. up_cam: zenith in
+    the camera frame; sigma_up_arcsec: its 1-sigma per axis (0 = exact).
+    solver: a ``PlateSolver`` (default ``default_solver()``, tetra3rs).
+    """
+    from starfusion.detect import assess_frame, detect_stars
+    from starfusion.imageio import LoadedImage, as_image, read_image
+
+    t0 = time.perf_counter()
+    t_utc_ns = int(as_utc_ns_array(t_utc_ns))
+    up = validate_up_cam(up_cam)
+    if isinstance(image, LoadedImage):
+        loaded = image
+    elif isinstance(image, np.ndarray):
+        loaded = as_image(image)
+    else:
+        loaded = read_image(image)
+    if (loaded.width_px, loaded.height_px) != (camera.width_px, camera.height_px):
+        raise InputError(
+            f"image is {loaded.width_px}x{loaded.height_px} px but the camera model is "
+            f"{camera.width_px}x{camera.height_px}: pass the intrinsics of this image"
+        )
+    stars = detect_stars(loaded.pixels, saturation_adu=loaded.saturation_adu)
+    quality = assess_frame(stars, saturation_adu=loaded.saturation_adu, min_good_stars=options.min_stars_matched)
+    if not quality.usable:
+        return _refused(quality.reason, t_utc_ns, t0, stars_detected=len(stars))
+    solver = default_solver() if solver is None else solver
+    plate = solver.solve(stars, camera, t_utc_ns)
+    return fix_from_plate(
+        plate, stars, t_utc_ns, camera, up_cam=up, sigma_up_arcsec=sigma_up_arcsec, height_m=height_m, options=options, t0=t0
+    )
+
+
+_DEFAULT_SOLVERS: dict[str, PlateSolver] = {}
+
+
+def default_solver(name: str = "tetra3rs") -> PlateSolver:
+    """A process-wide solver instance (its database stays loaded between frames)."""
+    if name not in ("tetra3rs", "astrometry"):
+        raise InputError(f"solver {name!r} is unknown: pass tetra3rs or astrometry")
+    if name not in _DEFAULT_SOLVERS:
+        if name == "tetra3rs":
+            from starfusion.solvers.tetra3 import TetraSolver
+
+            _DEFAULT_SOLVERS[name] = TetraSolver()
+        else:
+            from starfusion.solvers.astrometry_net import AstrometryNetSolver
+
+            _DEFAULT_SOLVERS[name] = AstrometryNetSolver()
+    return _DEFAULT_SOLVERS[name]

@@ -1,0 +1,201 @@
+"""Catalogue positions at the observation epoch, and a fast field query.
+
+Pure math on numpy arrays (the catalogue comes in as a ``StarCatalog``).
+
+Model: linear space motion at constant velocity, the catalogue proper motion
+taken as the transverse velocity at the catalogue epoch; radial velocity is
+not in the catalogue and parallax (there for Hipparcos stars) is not used:
+
+    u(t) = normalise(u0 + dt * (pmra * e_ra + pmdec * e_dec))
+
+This is what ``erfa.pmsafe`` does with zero radial velocity (tests check the
+two agree to 1e-3"). Errors of the model, per star:
+
+- radial velocity unknown: the perspective acceleration it causes is at most
+  1.3e-3"/yr^2 (Barnard's star), i.e. 0.06" after ten years, and far less
+  for every other star;
+- parallax not applied: positions are barycentric, not geocentric; the annual
+  parallax shift is at most 0.77" (Proxima), under 0.1" for all but a few
+  hundred stars of the catalogue and under 0.01" for the median star. A plate
+  fit over hundreds of stars averages it down to well below 0.01";
+- time scale: the epoch is computed from UTC instead of TT/TCB (about 69 s,
+  2e-6 yr), negligible for proper motion.
+
+Epoch conventions: Julian years (``2000.0 + (JD - 2451545.0) / 365.25``).
+
+The bundled catalogue (``starfusion.catalog``) has Hipparcos-2 proper motions
+for its ~109k Hipparcos stars (``pm_known``); the other Gaia stars have zero
+motion and stay at J2016.0. Why that matters, measured with Hipparcos-2
+proper motions (stars Hp < 8.5, 200-300 random 26 x 18 deg fields): after 10
+years a star has moved 0.25" (median; 1.05" at p90), and the field's mean
+motion does not average out: it is 29 mas/yr (median; 45 at p95), the solar
+reflex motion of stars ~200 pc away. A plate fit on stars without motion
+would leave the attitude off by 0.28" across the boresight (median; 0.41" at
+p95), about 9 m of zenith fix in 2026; fits therefore use the
+``StarCatalog.precise`` stars only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from starfusion.catalog import StarCatalog
+from starfusion.errors import InputError
+from starfusion.timeutil import as_utc_ns_array
+
+MAS_TO_RAD = np.pi / (180.0 * 3600.0 * 1000.0)
+# 2000-01-01T12:00:00 UTC as POSIX seconds (J2000.0 is that instant in TT; the
+# 64 s difference is 2e-6 yr and irrelevant to proper motion).
+_J2000_POSIX_S = 946_728_000.0
+_JULIAN_YEAR_S = 365.25 * 86400.0
+
+
+def has_proper_motion(catalog: StarCatalog) -> bool:
+    """True when the catalogue knows the motion of at least one star (``catalog.pm_known``)."""
+    return bool(np.any(catalog.pm_known))
+
+
+def jyear_from_utc_ns(t_utc_ns: int) -> float:
+    """POSIX/UTC nanoseconds -> Julian epoch in years (e.g. 2026.37)."""
+    t = as_utc_ns_array(t_utc_ns)
+    if t.ndim != 0:
+        raise InputError(f"t_utc_ns has shape {t.shape}: pass one integer time")
+    return 2000.0 + (int(t) * 1e-9 - _J2000_POSIX_S) / _JULIAN_YEAR_S
+
+
+def radec_to_unit(ra_deg: np.ndarray, dec_deg: np.ndarray) -> np.ndarray:
+    """(N,) RA, Dec in degrees -> (N, 3) unit vectors."""
+    ra = np.radians(np.asarray(ra_deg, dtype=np.float64))
+    dec = np.radians(np.asarray(dec_deg, dtype=np.float64))
+    cd = np.cos(dec)
+    return np.column_stack((cd * np.cos(ra), cd * np.sin(ra), np.sin(dec)))
+
+
+def unit_to_radec_deg(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) unit vectors -> RA in [0, 360), Dec in degrees."""
+    u = np.asarray(u, dtype=np.float64).reshape(-1, 3)
+    ra = np.degrees(np.arctan2(u[:, 1], u[:, 0])) % 360.0
+    dec = np.degrees(np.arctan2(u[:, 2], np.hypot(u[:, 0], u[:, 1])))
+    return ra, dec
+
+
+def propagate_unit_vectors(
+    ra_deg: np.ndarray,
+    dec_deg: np.ndarray,
+    pmra_mas_yr: np.ndarray,
+    pmdec_mas_yr: np.ndarray,
+    dt_yr: float,
+) -> np.ndarray:
+    """Unit vectors after ``dt_yr`` years of linear space motion (see module notes).
+
+    ``pmra_mas_yr`` includes the cos(dec) factor, as in Gaia.
+    """
+    ra = np.radians(np.asarray(ra_deg, dtype=np.float64))
+    dec = np.radians(np.asarray(dec_deg, dtype=np.float64))
+    sa, ca, sd, cd = np.sin(ra), np.cos(ra), np.sin(dec), np.cos(dec)
+    u0 = np.column_stack((cd * ca, cd * sa, sd))
+    e_ra = np.column_stack((-sa, ca, np.zeros_like(ra)))
+    e_dec = np.column_stack((-sd * ca, -sd * sa, cd))
+    mu_a = np.asarray(pmra_mas_yr, dtype=np.float64) * (MAS_TO_RAD * dt_yr)
+    mu_d = np.asarray(pmdec_mas_yr, dtype=np.float64) * (MAS_TO_RAD * dt_yr)
+    u = u0 + mu_a[:, None] * e_ra + mu_d[:, None] * e_dec
+    return u / np.linalg.norm(u, axis=1, keepdims=True)
+
+
+@dataclass(frozen=True)
+class CatalogAtEpoch:
+    """The catalogue propagated to ``epoch_jyear``, with a KD-tree for field queries.
+
+    ``dirs_icrs`` (N, 3): astrometric ICRS unit vectors, in the catalogue's
+    order (brightest first), so a row index is a catalogue index.
+    ``proper_motion_applied``: False when the catalogue has no proper motions;
+    the positions are then those of the catalogue epoch
+    (``position_epoch_jyear``), not of ``epoch_jyear``. When True, stars
+    without a known motion (``~catalog.pm_known``) still sit at the catalogue
+    epoch; ``catalog.precise`` marks the stars good to ~0.1" at the epoch.
+    """
+
+    catalog: StarCatalog
+    epoch_jyear: float
+    dirs_icrs: np.ndarray
+    proper_motion_applied: bool
+    _tree: object = field(repr=False, compare=False)
+    _sorted_ids: np.ndarray = field(repr=False, compare=False)
+    _id_order: np.ndarray = field(repr=False, compare=False)
+
+    def __len__(self) -> int:
+        return int(len(self.dirs_icrs))
+
+    @property
+    def position_epoch_jyear(self) -> float:
+        """Epoch the positions really refer to."""
+        return self.epoch_jyear if self.proper_motion_applied else float(self.catalog.epoch_jyear)
+
+    @property
+    def mag_g(self) -> np.ndarray:
+        return self.catalog.mag_g
+
+    def ra_dec_deg(self, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """RA, Dec (degrees, ICRS at the epoch) of catalogue rows ``index``."""
+        return unit_to_radec_deg(self.dirs_icrs[np.asarray(index, dtype=int)])
+
+    def cone(self, center_icrs: np.ndarray, radius_deg: float, mag_limit: float | None = None) -> np.ndarray:
+        """Catalogue rows within ``radius_deg`` of ``center_icrs`` (a unit vector), brightest first."""
+        c = np.asarray(center_icrs, dtype=np.float64).reshape(3)
+        n = np.linalg.norm(c)
+        if not np.isfinite(n) or n == 0.0:
+            raise InputError(f"cone centre {center_icrs}: pass a finite non-zero vector")
+        if not 0.0 < radius_deg <= 180.0:
+            raise InputError(f"cone radius {radius_deg} deg: pass a value in (0, 180]")
+        # Chord length for the angular radius: a ball query on unit vectors.
+        chord = 2.0 * np.sin(np.radians(radius_deg) / 2.0)
+        idx = np.asarray(self._tree.query_ball_point(c / n, chord), dtype=int)  # type: ignore[attr-defined]
+        idx.sort()  # rows are in brightness order
+        if mag_limit is not None:
+            idx = idx[self.catalog.mag_g[idx] <= mag_limit]
+        return idx
+
+    def nearest(self, dirs_icrs: np.ndarray, max_angle_arcsec: float) -> np.ndarray:
+        """Catalogue row nearest to each direction (N, 3); -1 where none is within ``max_angle_arcsec``."""
+        d = np.asarray(dirs_icrs, dtype=np.float64).reshape(-1, 3)
+        chord = 2.0 * np.sin(np.radians(max_angle_arcsec / 3600.0) / 2.0)
+        dist, rows = self._tree.query(d, k=1, distance_upper_bound=chord)  # type: ignore[attr-defined]
+        return np.where(np.isfinite(dist), rows, -1).astype(int)
+
+    def index_of_source_id(self, source_id: np.ndarray) -> np.ndarray:
+        """Catalogue rows of the given source ids; -1 where an id is not in the catalogue."""
+        ids = np.asarray(source_id, dtype=np.int64).reshape(-1)
+        pos = np.searchsorted(self._sorted_ids, ids)
+        pos = np.clip(pos, 0, len(self._sorted_ids) - 1)
+        found = self._sorted_ids[pos] == ids
+        return np.where(found, self._id_order[pos], -1)
+
+
+def catalog_at_epoch(catalog: StarCatalog, epoch_jyear: float) -> CatalogAtEpoch:
+    """Propagate every star to ``epoch_jyear`` and index the result (about 0.9 s for 480k stars).
+
+    Stars without a known proper motion stay at the catalogue epoch.
+    """
+    from scipy.spatial import cKDTree
+
+    if not np.isfinite(epoch_jyear) or not 1900.0 <= epoch_jyear <= 2200.0:
+        raise InputError(f"epoch {epoch_jyear}: pass a Julian year between 1900 and 2200")
+    pm = has_proper_motion(catalog)
+    if pm:
+        dirs = propagate_unit_vectors(
+            catalog.ra_deg, catalog.dec_deg, catalog.pmra_mas_yr, catalog.pmdec_mas_yr, epoch_jyear - catalog.epoch_jyear
+        )
+    else:
+        dirs = radec_to_unit(catalog.ra_deg, catalog.dec_deg)
+    order = np.argsort(catalog.source_id, kind="stable")
+    return CatalogAtEpoch(
+        catalog=catalog,
+        epoch_jyear=float(epoch_jyear),
+        dirs_icrs=dirs,
+        proper_motion_applied=pm,
+        _tree=cKDTree(dirs),
+        _sorted_ids=catalog.source_id[order],
+        _id_order=order,
+    )
