@@ -305,14 +305,17 @@ def _cmd_solver_db(args) -> int:
 
 
 def _add_demo(sub) -> None:
-    p = sub.add_parser("demo", help="run the built-in demonstration")
+    p = sub.add_parser("demo", help="run the built-in demonstration on generated frames")
+    p.add_argument("--out-dir", default="out/demo", help="where the generated frames and manifest go (default out/demo)")
     p.set_defaults(func=_cmd_demo)
 
 
 def _cmd_demo(args) -> int:
+    from pathlib import Path
+
     from starfusion.demo import run_demo
 
-    run_demo(sys.stdout)
+    run_demo(sys.stdout, Path(args.out_dir))
     return 0
 
 

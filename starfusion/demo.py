@@ -1,14 +1,20 @@
-"""The README demo: the zenith reduction on built-in cases, rigorous vs. the paper's method.
+"""The README demo: zenith fixes from generated star images, then the reduction alone.
 
-Each case starts from a known site and instant, computes the ICRS direction a
+Part 1 renders a few ZWO ASI178MM + 16 mm frames with the independent
+simulator (starfusion.sim), writes them with a manifest to the output folder
+(so ``starfusion fix --manifest`` can be run on them too), fixes each and
+prints the error against the true site, beside the paper's method.
+
+Part 2 starts from known sites and instants, computes the ICRS direction a
 plate solver would report for the zenith (forward reduction), then reduces it
-back with both methods and prints how far each lands from the true site.
+back with both methods.
 """
 
 from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TextIO
 
 import numpy as np
@@ -44,8 +50,79 @@ def _error_ne_m(lat_true, lon_true, lat, lon):
     return np.radians(lat - lat_true) * m_n, np.radians(dlon) * m_e * np.cos(np.radians(lat_true))
 
 
-def run_demo(out: TextIO) -> None:
-    out.write("starfusion demo: zenith reduction, rigorous (ERFA + IERS) vs. the paper's USNO method\n")
+@dataclass(frozen=True)
+class FrameCase:
+    name: str
+    latitude_deg: float
+    longitude_deg: float
+    time_utc: str
+    tilt_deg: float
+    tilt_azimuth_deg: float
+
+
+FRAME_CASES = (
+    FrameCase("Washington DC, level", 38.9217, -77.0669, "2018-07-10T03:21:13.25Z", 0.0, 0.0),
+    FrameCase("Atlantic, tilted 12 deg", 31.5, -40.25, "2024-11-02T01:10:00.5Z", 12.0, 60.0),
+    FrameCase("Outback, tilted 20 deg", -25.3, 131.0, "2026-06-15T13:45:00Z", 20.0, 250.0),
+)
+
+
+def run_frames(out: TextIO, out_dir: Path, seed: int = 1) -> list[dict]:
+    """Render, write, fix and score the frame cases; returns one record per frame."""
+    import csv
+
+    import cv2
+
+    from starfusion.fix import zenith_fix
+    from starfusion.sim import SensorModel, SkyScene, asi178mm_16mm_camera, enu_R_cam_from, render_frame
+    from starfusion.timeutil import format_utc_ns
+
+    rng = np.random.default_rng(seed)
+    cam = asi178mm_16mm_camera()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    out.write(f"Part 1: zenith fixes from generated frames (ZWO ASI178MM + 16 mm, {cam.width_px}x{cam.height_px}), "
+              f"written to {out_dir}/\n\n")
+    header = f"{'frame':26s} {'stars':>9s} | {'error':>8s} {'1-sigma N/E':>13s} {'time':>7s} | {'paper N err':>11s} {'paper E err':>11s}"
+    out.write(header + "\n" + "-" * len(header) + "\n")
+    records = []
+    manifest = out_dir / "frames.csv"
+    with manifest.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["image", "utc", "focal_px", "up_x", "up_y", "up_z"])
+        for i, case in enumerate(FRAME_CASES):
+            t_ns = parse_utc_ns(case.time_utc)
+            scene = SkyScene(t_utc_ns=t_ns, latitude_deg=case.latitude_deg, longitude_deg=case.longitude_deg,
+                             enu_R_cam=enu_R_cam_from(case.tilt_deg, case.tilt_azimuth_deg, 30.0 * i))
+            frame = render_frame(scene, cam, SensorModel(), rng)
+            name = f"frame{i}.png"
+            cv2.imwrite(str(out_dir / name), frame.image)
+            up = frame.up_cam
+            w.writerow([name, format_utc_ns(t_ns), f"{cam.fx_px:.4f}", *(f"{v:.9f}" for v in up)])
+            fix = zenith_fix(out_dir / name, t_ns, cam, up_cam=up)
+            if not fix.ok:
+                out.write(f"{case.name:26s} refused: {fix.reason}\n")
+                records.append({"frame": name, "status": fix.status})
+                continue
+            en, ee = _error_ne_m(case.latitude_deg, case.longitude_deg, fix.latitude_deg, fix.longitude_deg)
+            z = fix.plate.icrs_R_cam @ up  # the paper: the solver's J2000 zenith, USNO sidereal time
+            ra, dec = float(np.degrees(np.arctan2(z[1], z[0])) % 360.0), float(np.degrees(np.arcsin(z[2])))
+            paper = site_from_icrs_zenith(ra, dec, t_ns, method="usno")
+            pn, pe = _error_ne_m(case.latitude_deg, case.longitude_deg, paper.latitude_deg, paper.longitude_deg)
+            out.write(
+                f"{case.name:26s} {fix.stars_matched:4d}/{fix.stars_detected:<4d} | {np.hypot(en, ee):6.1f} m "
+                f"{fix.sigma_north_m:5.1f}/{fix.sigma_east_m:<5.1f} m {fix.solve_time_ms:5.0f} ms | "
+                f"{float(pn) / 1e3:+8.2f} km {float(pe) / 1e3:+8.2f} km\n"
+            )
+            records.append({"frame": name, "status": "ok", "error_m": float(np.hypot(en, ee)),
+                            "paper_error_m": float(np.hypot(pn, pe))})
+    out.write(f"\nThe same frames from the command line: starfusion fix --manifest {manifest}\n\n")
+    return records
+
+
+def run_demo(out: TextIO, out_dir: Path = Path("out/demo")) -> None:
+    out.write("starfusion demo\n\n")
+    run_frames(out, out_dir)
+    out.write("Part 2: zenith reduction alone, rigorous (ERFA + IERS) vs. the paper's USNO method\n")
     out.write(f"direction sigma {SIGMA_ARCSEC}\" per axis, clock sigma {TIME_SIGMA_S * 1e3:.0f} ms\n\n")
     header = f"{'case':28s} {'UTC':20s} {'RA zenith':>10s} {'Dec':>9s} | {'rigorous err':>12s} {'1-sigma N/E':>13s} | {'paper N err':>11s} {'paper E err':>11s}"
     out.write(header + "\n" + "-" * len(header) + "\n")

@@ -75,6 +75,8 @@ _EXTENDED_MOMENT_RATIO = 1.5
 _SHARP_MOMENT_RATIO = 0.45
 _SATURATED_SIGMA_FLOOR_PX = 0.1
 _MAX_SATURATED_HALF_PX = 64
+# Sirius in 0.5 s through a fast 16 mm lens clips a few px; the Moon's disc is ~30 px in radius.
+_MAX_SATURATED_RADIUS_PX = 16.0
 # Background model: polynomial degree (vignetting is ~r^2 + r^4) and node spacing of its table.
 _POLY_DEGREE = 4
 _NODE_STEP_PX = 16
@@ -579,8 +581,8 @@ def _measure_saturated(img, bg, px, py, sigma_psf, saturation_adu, gain) -> _Mea
         out["sigma_px"][i] = max(_SATURATED_SIGMA_FLOOR_PX, 0.05 * r_sat)
         out["radius"][i] = r_sat + 3 * sigma_psf + 2
         on_edge = x_lo == 0 or y_lo == 0 or x_hi == w or y_hi == h
-        # A clipped region wider than the largest stamp is the Moon, a lamp or a cloud edge.
-        valid[i] = (not on_edge) and need <= half and s0 > 0
+        # A clipped region wider than the brightest star's is the Moon, a lamp or a lit cloud.
+        valid[i] = (not on_edge) and need <= half and r_sat <= _MAX_SATURATED_RADIUS_PX and s0 > 0
     keep = valid
     return _Measured(
         out["x"][keep], out["y"][keep], out["flux"][keep], out["snr"][keep], out["sigma_px"][keep],

@@ -359,6 +359,17 @@ def test_extended_blob_rejected():
     assert np.all(match(s, x, y) >= 0)
 
 
+def test_saturated_moon_is_not_a_star():
+    rng = np.random.default_rng(13)
+    yy, xx = np.mgrid[0:300, 0:400]
+    img = 1000.0 + rng.normal(0, 10, (300, 400))
+    img[(xx - 200) ** 2 + (yy - 150) ** 2 <= 30**2] = 65535.0  # a clipped disc of 30 px radius
+    img = np.minimum(img + render_stars((300, 400), np.array([50.2]), np.array([50.7]), np.array([9000.0]), 1.2),
+                     65535.0)
+    s = detect_stars(img.astype(np.float32), saturation_adu=65535.0)
+    assert len(s) == 1 and abs(s.x_px[0] - 50.2) < 0.1 and not s.saturated[0]
+
+
 def test_nan_pixels_are_ignored(frame):
     img = frame.pixels.astype(np.float32)
     img[100:140, 200:260] = np.nan

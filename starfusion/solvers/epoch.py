@@ -105,8 +105,56 @@ def propagate_unit_vectors(
 
 
 @dataclass(frozen=True)
+class _EpochBase:
+    """Per-catalogue work done once: unit vectors and KD-tree at the catalogue
+    epoch, motion vectors, the id index. Any epoch is then ~20 ms away."""
+
+    u0: np.ndarray
+    du_per_yr: np.ndarray
+    tree0: object
+    max_motion_rad_yr: float
+    sorted_ids: np.ndarray
+    id_order: np.ndarray
+
+
+_BASES: dict[int, tuple[StarCatalog, _EpochBase]] = {}
+
+
+def _epoch_base(catalog: StarCatalog) -> _EpochBase:
+    from scipy.spatial import cKDTree
+
+    hit = _BASES.get(id(catalog))
+    if hit is not None and hit[0] is catalog:
+        return hit[1]
+    ra = np.radians(catalog.ra_deg)
+    dec = np.radians(catalog.dec_deg)
+    sa, ca, sd, cd = np.sin(ra), np.cos(ra), np.sin(dec), np.cos(dec)
+    u0 = np.column_stack((cd * ca, cd * sa, sd))
+    if has_proper_motion(catalog):
+        mu_a = np.where(catalog.pm_known, catalog.pmra_mas_yr, 0.0) * MAS_TO_RAD
+        mu_d = np.where(catalog.pm_known, catalog.pmdec_mas_yr, 0.0) * MAS_TO_RAD
+        du = mu_a[:, None] * np.column_stack((-sa, ca, np.zeros_like(ra))) + mu_d[:, None] * np.column_stack(
+            (-sd * ca, -sd * sa, cd)
+        )
+    else:
+        du = np.zeros_like(u0)
+    order = np.argsort(catalog.source_id, kind="stable")
+    base = _EpochBase(
+        u0, du, cKDTree(u0), float(np.max(np.linalg.norm(du, axis=1), initial=0.0)),
+        catalog.source_id[order], order,
+    )
+    _BASES.clear()  # one catalogue at a time in practice; do not pin old ones
+    _BASES[id(catalog)] = (catalog, base)
+    return base
+
+
+def _chord(angle_rad: float) -> float:
+    return 2.0 * np.sin(min(angle_rad, np.pi) / 2.0)
+
+
+@dataclass(frozen=True)
 class CatalogAtEpoch:
-    """The catalogue propagated to ``epoch_jyear``, with a KD-tree for field queries.
+    """The catalogue propagated to ``epoch_jyear``, with fast field queries.
 
     ``dirs_icrs`` (N, 3): astrometric ICRS unit vectors, in the catalogue's
     order (brightest first), so a row index is a catalogue index.
@@ -115,18 +163,22 @@ class CatalogAtEpoch:
     (``position_epoch_jyear``), not of ``epoch_jyear``. When True, stars
     without a known motion (``~catalog.pm_known``) still sit at the catalogue
     epoch; ``catalog.precise`` marks the stars good to ~0.1" at the epoch.
+    Queries search the catalogue-epoch KD-tree widened by the largest motion
+    since then, and decide on the epoch positions.
     """
 
     catalog: StarCatalog
     epoch_jyear: float
     dirs_icrs: np.ndarray
     proper_motion_applied: bool
-    _tree: object = field(repr=False, compare=False)
-    _sorted_ids: np.ndarray = field(repr=False, compare=False)
-    _id_order: np.ndarray = field(repr=False, compare=False)
+    _base: _EpochBase = field(repr=False, compare=False)
 
     def __len__(self) -> int:
         return int(len(self.dirs_icrs))
+
+    @property
+    def _margin_rad(self) -> float:
+        return self._base.max_motion_rad_yr * abs(self.epoch_jyear - self.catalog.epoch_jyear)
 
     @property
     def position_epoch_jyear(self) -> float:
@@ -149,9 +201,10 @@ class CatalogAtEpoch:
             raise InputError(f"cone centre {center_icrs}: pass a finite non-zero vector")
         if not 0.0 < radius_deg <= 180.0:
             raise InputError(f"cone radius {radius_deg} deg: pass a value in (0, 180]")
-        # Chord length for the angular radius: a ball query on unit vectors.
-        chord = 2.0 * np.sin(np.radians(radius_deg) / 2.0)
-        idx = np.asarray(self._tree.query_ball_point(c / n, chord), dtype=int)  # type: ignore[attr-defined]
+        c = c / n
+        radius = np.radians(radius_deg)
+        idx = np.asarray(self._base.tree0.query_ball_point(c, _chord(radius + self._margin_rad)), dtype=int)  # type: ignore[attr-defined]
+        idx = idx[self.dirs_icrs[idx] @ c >= np.cos(radius)]
         idx.sort()  # rows are in brightness order
         if mag_limit is not None:
             idx = idx[self.catalog.mag_g[idx] <= mag_limit]
@@ -160,42 +213,39 @@ class CatalogAtEpoch:
     def nearest(self, dirs_icrs: np.ndarray, max_angle_arcsec: float) -> np.ndarray:
         """Catalogue row nearest to each direction (N, 3); -1 where none is within ``max_angle_arcsec``."""
         d = np.asarray(dirs_icrs, dtype=np.float64).reshape(-1, 3)
-        chord = 2.0 * np.sin(np.radians(max_angle_arcsec / 3600.0) / 2.0)
-        dist, rows = self._tree.query(d, k=1, distance_upper_bound=chord)  # type: ignore[attr-defined]
-        return np.where(np.isfinite(dist), rows, -1).astype(int)
+        angle = np.radians(max_angle_arcsec / 3600.0)
+        k = min(8, len(self.dirs_icrs))
+        dist, rows = self._base.tree0.query(d, k=k, distance_upper_bound=_chord(angle + self._margin_rad))  # type: ignore[attr-defined]
+        rows = np.asarray(rows).reshape(len(d), k)
+        valid = np.isfinite(np.asarray(dist).reshape(len(d), k))
+        safe = np.where(valid, rows, 0)
+        cosines = np.where(valid, np.einsum("nkj,nj->nk", self.dirs_icrs[safe], d), -2.0)
+        best = np.argmax(cosines, axis=1)
+        ok = cosines[np.arange(len(d)), best] >= np.cos(angle)
+        return np.where(ok, safe[np.arange(len(d)), best], -1).astype(int)
 
     def index_of_source_id(self, source_id: np.ndarray) -> np.ndarray:
         """Catalogue rows of the given source ids; -1 where an id is not in the catalogue."""
         ids = np.asarray(source_id, dtype=np.int64).reshape(-1)
-        pos = np.searchsorted(self._sorted_ids, ids)
-        pos = np.clip(pos, 0, len(self._sorted_ids) - 1)
-        found = self._sorted_ids[pos] == ids
-        return np.where(found, self._id_order[pos], -1)
+        sorted_ids = self._base.sorted_ids
+        pos = np.clip(np.searchsorted(sorted_ids, ids), 0, len(sorted_ids) - 1)
+        found = sorted_ids[pos] == ids
+        return np.where(found, self._base.id_order[pos], -1)
 
 
 def catalog_at_epoch(catalog: StarCatalog, epoch_jyear: float) -> CatalogAtEpoch:
-    """Propagate every star to ``epoch_jyear`` and index the result (about 0.9 s for 480k stars).
+    """Propagate every star to ``epoch_jyear`` (linear space motion; ~20 ms after the
+    first call per catalogue, which builds the index).
 
     Stars without a known proper motion stay at the catalogue epoch.
     """
-    from scipy.spatial import cKDTree
-
     if not np.isfinite(epoch_jyear) or not 1900.0 <= epoch_jyear <= 2200.0:
         raise InputError(f"epoch {epoch_jyear}: pass a Julian year between 1900 and 2200")
+    base = _epoch_base(catalog)
     pm = has_proper_motion(catalog)
     if pm:
-        dirs = propagate_unit_vectors(
-            catalog.ra_deg, catalog.dec_deg, catalog.pmra_mas_yr, catalog.pmdec_mas_yr, epoch_jyear - catalog.epoch_jyear
-        )
+        u = base.u0 + (epoch_jyear - catalog.epoch_jyear) * base.du_per_yr
+        dirs = u / np.linalg.norm(u, axis=1, keepdims=True)
     else:
-        dirs = radec_to_unit(catalog.ra_deg, catalog.dec_deg)
-    order = np.argsort(catalog.source_id, kind="stable")
-    return CatalogAtEpoch(
-        catalog=catalog,
-        epoch_jyear=float(epoch_jyear),
-        dirs_icrs=dirs,
-        proper_motion_applied=pm,
-        _tree=cKDTree(dirs),
-        _sorted_ids=catalog.source_id[order],
-        _id_order=order,
-    )
+        dirs = base.u0
+    return CatalogAtEpoch(catalog=catalog, epoch_jyear=float(epoch_jyear), dirs_icrs=dirs, proper_motion_applied=pm, _base=base)
