@@ -77,6 +77,9 @@ _SATURATED_SIGMA_FLOOR_PX = 0.1
 _MAX_SATURATED_HALF_PX = 64
 # Sirius in 0.5 s through a fast 16 mm lens clips a few px; the Moon's disc is ~30 px in radius.
 _MAX_SATURATED_RADIUS_PX = 16.0
+# Flux of a wide source inside its half-peak plateau + 2 PSF sigma, over that inside + 6 sigma:
+# ~1 for a blurred disc, 0.75 for a Gaussian blob of 6 px sigma (1.2 px PSF).
+_DISC_EDGE_FLUX_FRACTION = 0.9
 # Background model: polynomial degree (vignetting is ~r^2 + r^4) and node spacing of its table.
 _POLY_DEGREE = 4
 _NODE_STEP_PX = 16
@@ -286,6 +289,12 @@ def _finish(img, bg, flat, flat_f, width, height, px, py, idx, filt_peak, keep, 
     stars = [res.select(good)]
     if core.any():
         stars.append(_measure_saturated(img, bg, px[core], py[core], sigma_ref, saturation_adu, gain_e_per_adu))
+    wide = res.valid & (ratio >= _EXTENDED_MOMENT_RATIO)
+    if wide.any():
+        # compact but wider than the PSF: measured on its half-peak plateau; blobs
+        # wider than the brightest star's clipped core are still dropped there
+        ux, uy = px[unsat][wide], py[unsat][wide]
+        stars.append(_measure_saturated(img, bg, ux, uy, sigma_ref, saturation_adu, gain_e_per_adu, core_fraction=0.5))
     x = np.concatenate([s.x for s in stars])
     y = np.concatenate([s.y for s in stars])
     flux = np.concatenate([s.flux for s in stars])
@@ -531,8 +540,13 @@ def _psf_sigma_from_moments(res: _Measured, sigma_window: float) -> float | None
     return float(np.clip(np.sqrt(np.median(sig2)), 0.3, 20.0))
 
 
-def _measure_saturated(img, bg, px, py, sigma_psf, saturation_adu, gain) -> _Measured:
-    """Saturated cores: wide-window centroid over the clipped plateau, rim-fit flux for ranking."""
+def _measure_saturated(img, bg, px, py, sigma_psf, saturation_adu, gain, core_fraction=None) -> _Measured:
+    """Saturated cores: wide-window centroid over the clipped plateau, rim-fit flux for ranking.
+
+    With ``core_fraction`` the plateau is instead every pixel above that
+    fraction of the stamp's peak: compact sources wider than the PSF (a
+    defocused bright star, a planetarium's disc) measured the same way.
+    """
     h, w = img.shape
     n = len(px)
     out = {k: np.full(n, np.nan) for k in ("x", "y", "flux", "snr", "sigma_px", "radius")}
@@ -543,9 +557,13 @@ def _measure_saturated(img, bg, px, py, sigma_psf, saturation_adu, gain) -> _Mea
             y_lo, y_hi = max(0, py[i] - half), min(h, py[i] + half + 1)
             x_lo, x_hi = max(0, px[i] - half), min(w, px[i] + half + 1)
             raw = img[y_lo:y_hi, x_lo:x_hi].astype(np.float64)
-            sat = raw >= saturation_adu
+            if core_fraction is None:
+                sat = raw >= saturation_adu
+            else:
+                above = raw - bg.level_at(np.array([float(px[i])]), np.array([float(py[i])]))[0]
+                sat = above >= core_fraction * above[min(py[i] - y_lo, above.shape[0] - 1), min(px[i] - x_lo, above.shape[1] - 1)]
             r_sat = math.sqrt(sat.sum() / math.pi)
-            need = int(math.ceil(r_sat + 4 * sigma_psf + 2))
+            need = int(math.ceil(r_sat + (4 if core_fraction is None else 6) * sigma_psf + 2))
             if need <= half or half >= _MAX_SATURATED_HALF_PX:
                 break
             half = min(need, _MAX_SATURATED_HALF_PX)
@@ -583,10 +601,15 @@ def _measure_saturated(img, bg, px, py, sigma_psf, saturation_adu, gain) -> _Mea
         on_edge = x_lo == 0 or y_lo == 0 or x_hi == w or y_hi == h
         # A clipped region wider than the brightest star's is the Moon, a lamp or a lit cloud.
         valid[i] = (not on_edge) and need <= half and r_sat <= _MAX_SATURATED_RADIUS_PX and s0 > 0
+        if core_fraction is not None and valid[i]:
+            # a disc (PSF-blurred plateau) has a sharp edge; a galaxy or glow fades slowly
+            inner = data[r2 <= (r_sat + 2 * sigma_psf) ** 2].sum()
+            outer = data[r2 <= (r_sat + 6 * sigma_psf) ** 2].sum()
+            valid[i] = outer > 0 and inner >= _DISC_EDGE_FLUX_FRACTION * outer
     keep = valid
     return _Measured(
         out["x"][keep], out["y"][keep], out["flux"][keep], out["snr"][keep], out["sigma_px"][keep],
-        np.ones(int(keep.sum()), bool), np.full(int(keep.sum()), np.nan), np.ones(int(keep.sum()), bool),
+        np.full(int(keep.sum()), core_fraction is None), np.full(int(keep.sum()), np.nan), np.ones(int(keep.sum()), bool),
         out["radius"][keep],
     )
 

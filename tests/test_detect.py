@@ -403,3 +403,24 @@ def test_bad_input_raises(bad):
 def test_bad_parameters_raise(kwargs):
     with pytest.raises(InputError):
         detect_stars(np.zeros((50, 50), np.float32), **kwargs)
+
+
+def test_planetarium_discs_are_stars():
+    # Sky-chart programs draw stars as flat discs sized by magnitude; a
+    # defocused bright star looks the same. They are compact, so kept.
+    h, w = 200, 300
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    img = np.full((h, w), 6.0)
+    centres = [(50.3, 60.6, 3.0), (150.7, 100.2, 5.0), (240.4, 140.9, 7.0)]
+    for cx, cy, r in centres:
+        # anti-aliased disc: coverage of each pixel by a disc of radius r
+        d = np.hypot(xx - cx, yy - cy)
+        img = np.maximum(img, 250.0 * np.clip(r + 0.5 - d, 0.0, 1.0))
+    s = detect_stars(img.astype(np.float32), saturation_adu=255.0)
+    assert len(s) == 3
+    for cx, cy, _ in centres:
+        k = int(np.argmin(np.hypot(s.x_px - cx, s.y_px - cy)))
+        assert np.hypot(s.x_px[k] - cx, s.y_px[k] - cy) < 0.1
+    # and bigger discs rank brighter
+    order = [int(np.argmin(np.hypot(s.x_px - cx, s.y_px - cy))) for cx, cy, _ in centres]
+    assert s.flux_adu[order[2]] > s.flux_adu[order[1]] > s.flux_adu[order[0]]

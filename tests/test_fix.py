@@ -86,14 +86,15 @@ def test_vertical_sigma_enters_covariance(level_frame):
     assert fix.sigma_east_m == pytest.approx(308.0, rel=0.05)
 
 
-def test_planetarium_screenshot_8bit_rgb(tmp_path):
-    scene = SkyScene(t_utc_ns=T, latitude_deg=-33.9, longitude_deg=18.4)
+@pytest.mark.parametrize("lat,lon", [(-33.9, 18.4), (64.1, -21.9), (0.3, 100.0), (40.0, -100.0)])
+def test_planetarium_screenshot_8bit_rgb(tmp_path, lat, lon):
+    scene = SkyScene(t_utc_ns=T, latitude_deg=lat, longitude_deg=lon)
     rgb = render_planetarium(scene, CAM, PlanetariumStyle()).image
     path = tmp_path / "screenshot.png"
     cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     fix = zenith_fix(path, T, CAM)
     assert fix.ok, fix.reason
-    assert np.hypot(*_error_m(fix, -33.9, 18.4)) < TOL_M
+    assert np.hypot(*_error_m(fix, lat, lon)) < TOL_M
 
 
 def test_saturated_bright_stars():
@@ -183,3 +184,15 @@ def test_cli_fix_errors(level_frame, tmp_path, capsys):
     bad.write_text("file,time\nx.png,2025-01-01T00:00:00Z\n")
     assert main(["fix", "--manifest", str(bad)]) == 2
     assert "missing column" in capsys.readouterr().err
+
+
+def test_plate_solution_as_wcs(level_frame):
+    fix = zenith_fix(level_frame.image, T, CAM)
+    w = fix.plate.wcs()
+    # the WCS maps truth pixel positions of bright stars to their catalogue places to ~an arcsec
+    # (apparent-vs-astrometric differential aberration and refraction over the field are ~1-3")
+    sel = level_frame.in_image & (level_frame.mag_g < 6)
+    ra, dec = w.pixel_to_world_values(level_frame.x_px[sel], level_frame.y_px[sel])
+    dra = ((ra - level_frame.ra_deg[sel] + 180) % 360 - 180) * np.cos(np.radians(level_frame.dec_deg[sel]))
+    sep = np.hypot(dra, dec - level_frame.dec_deg[sel]) * 3600
+    assert np.median(sep) < 5.0, np.median(sep)

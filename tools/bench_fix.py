@@ -52,6 +52,7 @@ T_HI = parse_utc_ns("2027-06-01T00:00:00Z")
 @dataclass
 class Frame:
     scene: SkyScene
+    fits16: bytes
     png16: bytes
     image: np.ndarray
     up_cam: np.ndarray
@@ -89,6 +90,17 @@ def error_ne_m(lat_true, lon_true, lat, lon):
     return np.array([np.radians(lat - lat_true) * m_n, np.radians(dlon) * m_e * np.cos(np.radians(lat_true))])
 
 
+def fits_bytes(image: np.ndarray) -> bytes:
+    """16-bit FITS, as astronomy camera software writes frames."""
+    import io
+
+    from astropy.io import fits
+
+    buf = io.BytesIO()
+    fits.PrimaryHDU(image).writeto(buf)
+    return buf.getvalue()
+
+
 def make_frames(rng, n, max_tilt_deg, cam, sensor) -> list[Frame]:
     out = []
     for _ in range(n):
@@ -100,7 +112,7 @@ def make_frames(rng, n, max_tilt_deg, cam, sensor) -> list[Frame]:
         scene = SkyScene(t_utc_ns=t, latitude_deg=lat, longitude_deg=lon, enu_R_cam=R)
         fr = render_frame(scene, cam, sensor, rng)
         ok, png = cv2.imencode(".png", fr.image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-        out.append(Frame(scene, png.tobytes(), fr.image, fr.up_cam, fr.x_px, fr.y_px, fr.mag_g, fr.in_image))
+        out.append(Frame(scene, fits_bytes(fr.image), png.tobytes(), fr.image, fr.up_cam, fr.x_px, fr.y_px, fr.mag_g, fr.in_image))
     return out
 
 
@@ -125,12 +137,13 @@ def record(row: Row, frame: Frame, fix: ZenithFix | None, lat=None, lon=None, co
         row.times_ms.append(ms)
 
 
-def run_ours(frames, solver_name, label) -> tuple[Row, list[ZenithFix]]:
+def run_ours(frames, solver_name, label, fmt="fits") -> tuple[Row, list[ZenithFix]]:
     row = Row(label)
     solver = default_solver(solver_name)
     fixes = []
     for f in frames:
-        fix = zenith_fix(f.png16, f.scene.t_utc_ns, CAM, up_cam=f.up_cam, solver=solver)
+        data = f.fits16 if fmt == "fits" else f.png16
+        fix = zenith_fix(data, f.scene.t_utc_ns, CAM, up_cam=f.up_cam, solver=solver)
         fixes.append(fix)
         record(row, f, fix)
     return row, fixes
@@ -164,7 +177,7 @@ def run_zenith_fixer(frames) -> Row | None:
         utc = dt.datetime.fromtimestamp(t // 10**9, dt.timezone.utc) + dt.timedelta(microseconds=(t % 10**9) // 1000)
         a = time.perf_counter()
         try:
-            img = cv2.imdecode(np.frombuffer(f.png16, np.uint8), cv2.IMREAD_UNCHANGED)
+            img = read_image(f.fits16).pixels.astype(np.uint16)
             up = (float(f.up_cam[0]), float(f.up_cam[1]), float(f.up_cam[2]))
             res = zenith.resolve_fix(img, CAM.fx_px, CAM.cx_px, CAM.cy_px, up, utc, catalog)
         except Exception as exc:  # its refusals are ZenithError; anything else is a refusal too
@@ -217,7 +230,7 @@ def styles_and_refusals(rng, sensor):
             else:
                 img = render_frame(scene, CAM, sensor, rng).image
                 ok, enc = cv2.imencode(".png", img)
-            frame = Frame(scene, enc.tobytes(), img, np.array([0, 0, 1.0]), None, None, None, None)
+            frame = Frame(scene, b"", enc.tobytes(), img, np.array([0, 0, 1.0]), None, None, None, None)
             record(row, frame, zenith_fix(frame.png16, t, CAM))
         rows.append(row)
         print("   " + row.summary(n))
@@ -227,7 +240,7 @@ def styles_and_refusals(rng, sensor):
     base = dict(t_utc_ns=t, latitude_deg=35.0, longitude_deg=-106.0)
     cases = {
         "no stars (lens cap)": np.full((CAM.height_px, CAM.width_px), 300, np.uint16) + rng.poisson(5, (CAM.height_px, CAM.width_px)).astype(np.uint16),
-        "heavy cloud (95% cover, 2% transmission)": render_frame(SkyScene(**base, cloud_cover_fraction=0.95, cloud_transmission=0.02), CAM, sensor, rng).image,
+        "heavy overcast (1% transmission)": render_frame(SkyScene(**base, cloud_cover_fraction=1.0, cloud_transmission=0.01), CAM, sensor, rng).image,
         "daylight sky (5 mag/arcsec^2)": render_frame(SkyScene(**base, sky_mag_per_arcsec2=5.0), CAM, sensor, rng).image,
     }
     for label, img in cases.items():
@@ -273,15 +286,19 @@ def main() -> None:
 
     for label, tilt in (("level camera", 0.0), ("camera tilted up to 20 deg, true up_cam given", 20.0)):
         frames = make_frames(rng, args.frames, tilt, CAM, sensor)
-        dec = [read_image(f.png16) for f in frames[:10]]
-        a = time.perf_counter()
-        for f in frames[:10]:
-            read_image(f.png16)
-        decode_ms = (time.perf_counter() - a) / 10 * 1e3
-        print(f"== {args.frames} frames, {label} (16-bit PNG decode {decode_ms:.0f} ms/frame, included in the times)")
+        decode_ms = {}
+        for fmt in ("fits16", "png16"):
+            a = time.perf_counter()
+            for f in frames[:10]:
+                read_image(getattr(f, fmt))
+            decode_ms[fmt] = (time.perf_counter() - a) / 10 * 1e3
+        print(f"== {args.frames} frames, {label}; 16-bit FITS files (decode {decode_ms['fits16']:.0f} ms/frame, "
+              f"included in the times)")
         rows = []
         ours, fixes = run_ours(frames, "tetra3rs", "starfusion + tetra3rs")
         rows.append(ours)
+        png_row, _ = run_ours(frames, "tetra3rs", "starfusion + tetra3rs, PNG files", fmt="png")
+        rows.append(png_row)
         if not args.no_astrometry:
             try:
                 row, _ = run_ours(frames, "astrometry", "starfusion + astrometry.net")
@@ -299,7 +316,7 @@ def main() -> None:
         if ours.nees:
             print(f"   consistency: mean NEES of our fixes {np.mean(ours.nees):.2f} (2 = ideal for 2 DOF)")
         base = np.median(ours.times_ms)
-        for row in rows[1:]:
+        for row in rows[2:]:
             if row.times_ms:
                 print(f"   speed: {row.method} takes {np.median(row.times_ms) / base:.1f}x the time of starfusion + tetra3rs")
         for reason in sorted(set(ours.refused)):

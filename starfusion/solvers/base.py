@@ -82,6 +82,36 @@ class PlateSolution:
         r = self.residuals_arcsec
         return float(np.sqrt(np.mean(r * r))) if len(r) else float("nan")
 
+    def wcs(self):
+        """The solution as a FITS TAN WCS about the principal point (astropy ``WCS``).
+
+        CRPIX is the principal point (1-based, FITS), CRVAL the ICRS direction
+        seen there; the camera's distortion (``camera.dist_coeffs``) is not in
+        the WCS, so apply it to pixels first (``camera.pixels_to_rays_cam``).
+        """
+        from astropy.wcs import WCS
+
+        if self.icrs_R_cam is None or self.camera is None:
+            raise ValueError(f"refused solution has no WCS: {self.reason}")
+        R, cam = self.icrs_R_cam, self.camera
+        c = R[:, 2]
+        east = np.cross([0.0, 0.0, 1.0], c)
+        east /= np.linalg.norm(east)
+        north = np.cross(c, east)
+        # tangent-plane coordinates of pixel offsets: xi = u e.Rx + v e.Ry, eta likewise
+        cd = np.degrees(
+            np.array([[east @ R[:, 0] / cam.fx_px, east @ R[:, 1] / cam.fy_px],
+                      [north @ R[:, 0] / cam.fx_px, north @ R[:, 1] / cam.fy_px]])
+        )
+        w = WCS(naxis=2)
+        w.wcs.ctype = ["RA---TAN", "DEC--TAN"]
+        w.wcs.crpix = [cam.cx_px + 1.0, cam.cy_px + 1.0]
+        w.wcs.crval = list(self.boresight_ra_dec_deg)
+        w.wcs.cd = cd
+        w.wcs.radesys = "ICRS"
+        w.pixel_shape = (cam.width_px, cam.height_px)
+        return w
+
     @property
     def boresight_ra_dec_deg(self) -> tuple[float, float]:
         if self.icrs_R_cam is None:
@@ -136,7 +166,7 @@ def plate_solution_from_matches(
         fit = refine_solution(
             stars,
             camera,
-            cat.dirs_icrs[field],
+            cat.dirs(field),
             field,
             icrs_R_cam0,
             initial_pairs=pairs,
@@ -146,7 +176,7 @@ def plate_solution_from_matches(
         )
     except RefitError as exc:
         return refused(solver, f"refit failed: {exc}", (time.perf_counter() - t0) * 1e3)
-    ra, dec = unit_to_radec_deg(cat.dirs_icrs[fit.catalog_index])
+    ra, dec = unit_to_radec_deg(cat.dirs(fit.catalog_index))
     return PlateSolution(
         status="ok",
         reason="",

@@ -38,6 +38,7 @@ p95), about 9 m of zenith fix in 2026; fits therefore use the
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -169,12 +170,24 @@ class CatalogAtEpoch:
 
     catalog: StarCatalog
     epoch_jyear: float
-    dirs_icrs: np.ndarray
     proper_motion_applied: bool
     _base: _EpochBase = field(repr=False, compare=False)
 
     def __len__(self) -> int:
-        return int(len(self.dirs_icrs))
+        return int(len(self._base.u0))
+
+    def dirs(self, index: np.ndarray) -> np.ndarray:
+        """Unit vectors of catalogue rows ``index`` at the epoch (only those are propagated)."""
+        idx = np.asarray(index, dtype=int)
+        if not self.proper_motion_applied:
+            return self._base.u0[idx]
+        u = self._base.u0[idx] + (self.epoch_jyear - self.catalog.epoch_jyear) * self._base.du_per_yr[idx]
+        return u / np.linalg.norm(u, axis=-1, keepdims=True)
+
+    @cached_property
+    def dirs_icrs(self) -> np.ndarray:
+        """(N, 3) every star at the epoch (computed on first use, ~20 ms)."""
+        return self.dirs(np.arange(len(self)))
 
     @property
     def _margin_rad(self) -> float:
@@ -191,7 +204,7 @@ class CatalogAtEpoch:
 
     def ra_dec_deg(self, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """RA, Dec (degrees, ICRS at the epoch) of catalogue rows ``index``."""
-        return unit_to_radec_deg(self.dirs_icrs[np.asarray(index, dtype=int)])
+        return unit_to_radec_deg(self.dirs(index))
 
     def cone(self, center_icrs: np.ndarray, radius_deg: float, mag_limit: float | None = None) -> np.ndarray:
         """Catalogue rows within ``radius_deg`` of ``center_icrs`` (a unit vector), brightest first."""
@@ -204,7 +217,7 @@ class CatalogAtEpoch:
         c = c / n
         radius = np.radians(radius_deg)
         idx = np.asarray(self._base.tree0.query_ball_point(c, _chord(radius + self._margin_rad)), dtype=int)  # type: ignore[attr-defined]
-        idx = idx[self.dirs_icrs[idx] @ c >= np.cos(radius)]
+        idx = idx[self.dirs(idx) @ c >= np.cos(radius)]
         idx.sort()  # rows are in brightness order
         if mag_limit is not None:
             idx = idx[self.catalog.mag_g[idx] <= mag_limit]
@@ -219,7 +232,7 @@ class CatalogAtEpoch:
         rows = np.asarray(rows).reshape(len(d), k)
         valid = np.isfinite(np.asarray(dist).reshape(len(d), k))
         safe = np.where(valid, rows, 0)
-        cosines = np.where(valid, np.einsum("nkj,nj->nk", self.dirs_icrs[safe], d), -2.0)
+        cosines = np.where(valid, np.einsum("nkj,nj->nk", self.dirs(safe), d), -2.0)
         best = np.argmax(cosines, axis=1)
         ok = cosines[np.arange(len(d)), best] >= np.cos(angle)
         return np.where(ok, safe[np.arange(len(d)), best], -1).astype(int)
@@ -234,18 +247,14 @@ class CatalogAtEpoch:
 
 
 def catalog_at_epoch(catalog: StarCatalog, epoch_jyear: float) -> CatalogAtEpoch:
-    """Propagate every star to ``epoch_jyear`` (linear space motion; ~20 ms after the
-    first call per catalogue, which builds the index).
+    """The catalogue at ``epoch_jyear`` (linear space motion, applied to the stars a
+    query touches; the first call per catalogue builds the index, ~0.6 s).
 
     Stars without a known proper motion stay at the catalogue epoch.
     """
     if not np.isfinite(epoch_jyear) or not 1900.0 <= epoch_jyear <= 2200.0:
         raise InputError(f"epoch {epoch_jyear}: pass a Julian year between 1900 and 2200")
-    base = _epoch_base(catalog)
-    pm = has_proper_motion(catalog)
-    if pm:
-        u = base.u0 + (epoch_jyear - catalog.epoch_jyear) * base.du_per_yr
-        dirs = u / np.linalg.norm(u, axis=1, keepdims=True)
-    else:
-        dirs = base.u0
-    return CatalogAtEpoch(catalog=catalog, epoch_jyear=float(epoch_jyear), dirs_icrs=dirs, proper_motion_applied=pm, _base=base)
+    return CatalogAtEpoch(
+        catalog=catalog, epoch_jyear=float(epoch_jyear), proper_motion_applied=has_proper_motion(catalog),
+        _base=_epoch_base(catalog),
+    )

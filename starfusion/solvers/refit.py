@@ -295,8 +295,13 @@ def _robust_scale(r_norm: np.ndarray) -> float:
 
 
 def _fit_once(model: _Model, v_cam0: np.ndarray, xy: np.ndarray, sig: np.ndarray, p0: np.ndarray, loss: str, f_scale: float):
-    from scipy.optimize import least_squares
+    """Gauss-Newton (chord form) with iteratively reweighted residuals (soft-L1 or plain).
 
+    The model is nearly linear in its small parameters, so the Jacobian at the
+    start serves every step (and the covariance: it changes by ~1e-4 over the
+    step); this keeps the fit to ~10 model evaluations, which matters because
+    the whole fix has ~100 ms per frame.
+    """
     steps = np.array([_STEP["rot"]] * 3 + [_STEP[n] for n in model.names])
 
     def fun(p):
@@ -310,8 +315,22 @@ def _fit_once(model: _Model, v_cam0: np.ndarray, xy: np.ndarray, sig: np.ndarray
             J[:, k] = (fun(p + dp) - fun(p - dp)) / (2.0 * steps[k])
         return J
 
-    res = least_squares(fun, p0, jac=jac, loss=loss, f_scale=f_scale, x_scale="jac", method="trf", xtol=1e-12, ftol=1e-12, gtol=1e-12)
-    return res.x, fun(res.x), jac(res.x)
+    p = np.array(p0, dtype=np.float64)
+    f = fun(p)
+    J = jac(p)
+    for _ in range(30):
+        # soft-L1: rho(z) = 2 (sqrt(1 + z) - 1), z = (f / f_scale)^2; IRLS weight rho'(z)
+        w = 1.0 / np.sqrt(1.0 + (f / f_scale) ** 2) if loss == "soft_l1" else np.ones_like(f)
+        JtW = J.T * w
+        try:
+            delta = np.linalg.solve(JtW @ J, -(JtW @ f))
+        except np.linalg.LinAlgError as exc:
+            raise RefitError("degenerate star geometry: the normal matrix is singular") from exc
+        p = p + delta
+        f = fun(p)
+        if np.all(np.abs(delta) <= 1e-10 * np.maximum(1.0, np.abs(p)) + steps * 1e-4):
+            break
+    return p, f, J
 
 
 def fit_matched_stars(
