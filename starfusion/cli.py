@@ -166,40 +166,56 @@ def _cmd_fix(args) -> int:
     return 0 if out["status"] == "ok" else 1
 
 
+def _read_manifest(path_text: str, required: tuple[str, ...]):
+    """CSV manifest -> (folder the image paths are relative to, rows as dicts)."""
+    import csv
+    from pathlib import Path
+
+    from starfusion.errors import InputError
+
+    path = Path(path_text)
+    try:
+        with path.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+    except OSError as exc:
+        raise InputError(f"manifest {path}: cannot read it ({exc.strerror})") from exc
+    if not rows:
+        raise InputError(f"manifest {path}: no rows; columns are {','.join(required)} plus optional ones")
+    missing = [c for c in required if c not in rows[0]]
+    if missing:
+        raise InputError(f"manifest {path}: missing column(s) {', '.join(missing)}; need {','.join(required)}")
+    return path.parent, rows
+
+
+def _row_image_path(folder, row) -> tuple[str, str]:
+    from pathlib import Path
+
+    image = (row.get("image") or "").strip()
+    return image, str(Path(image) if Path(image).is_absolute() else folder / image)
+
+
+def _row_float(row, name: str) -> float | None:
+    v = (row.get(name) or "").strip()
+    return float(v) if v else None
+
+
 MANIFEST_COLUMNS = ("image", "utc", "focal_px")
 MANIFEST_OUTPUT = ("status", "reason", "latitude_deg", "longitude_deg", "sigma_north_m", "sigma_east_m",
                    "stars_detected", "stars_matched", "solve_time_ms")
 
 
 def _cmd_fix_manifest(args) -> int:
-    import csv
-    from pathlib import Path
+    from starfusion.errors import StarfusionError
 
-    from starfusion.errors import InputError, StarfusionError
-
-    path = Path(args.manifest)
-    try:
-        rows = list(csv.DictReader(path.open(newline="")))
-    except OSError as exc:
-        raise InputError(f"manifest {path}: cannot read it ({exc.strerror})") from exc
-    if not rows:
-        raise InputError(f"manifest {path}: no rows; columns are image,utc,focal_px[,cx,cy,up_x,up_y,up_z]")
-    missing = [c for c in MANIFEST_COLUMNS if c not in rows[0]]
-    if missing:
-        raise InputError(f"manifest {path}: missing column(s) {', '.join(missing)}; need image,utc,focal_px")
+    folder, rows = _read_manifest(args.manifest, MANIFEST_COLUMNS)
     worst = 0
     for i, row in enumerate(rows, start=2):
-        image = (row.get("image") or "").strip()
-        image_path = str((path.parent / image) if not Path(image).is_absolute() else Path(image))
+        image, image_path = _row_image_path(folder, row)
         try:
-            def opt(name):
-                v = (row.get(name) or "").strip()
-                return float(v) if v else None
-
-            up = [opt(k) for k in ("up_x", "up_y", "up_z")]
+            up = [_row_float(row, k) for k in ("up_x", "up_y", "up_z")]
             up_text = args.up if all(v is None for v in up) else ",".join(str(v) for v in up)
-            focal = opt("focal_px")
-            out = _fix_one(image_path, (row.get("utc") or "").strip(), focal, opt("cx"), opt("cy"), up_text, None, args)
+            out = _fix_one(image_path, (row.get("utc") or "").strip(), _row_float(row, "focal_px"), _row_float(row, "cx"),
+                           _row_float(row, "cy"), up_text, None, args)
         except (StarfusionError, ValueError) as exc:
             out = {"status": "refused", "reason": f"manifest line {i}: {exc}"}
         record = {"image": image, **{k: None for k in MANIFEST_OUTPUT}, **out}
@@ -226,7 +242,6 @@ def _add_calibrate(sub) -> None:
 
 
 def _cmd_calibrate(args) -> int:
-    import csv
     from pathlib import Path
 
     from starfusion.calibrate import CalibrationFrame, calibrate_camera
@@ -241,22 +256,15 @@ def _cmd_calibrate(args) -> int:
         if t.strip() not in terms:
             raise InputError(f"--fit term {t!r} is unknown: pass a comma list of focal,k1,k2,pp")
         fit.extend(terms[t.strip()])
-    path = Path(args.manifest)
-    try:
-        rows = list(csv.DictReader(path.open(newline="")))
-    except OSError as exc:
-        raise InputError(f"manifest {path}: cannot read it ({exc.strerror})") from exc
-    if not rows or "image" not in rows[0] or "utc" not in rows[0]:
-        raise InputError(f"manifest {path}: needs columns image,utc[,up_x,up_y,up_z] and at least one row")
+    folder, rows = _read_manifest(args.manifest, ("image", "utc"))
     frames, camera = [], None
     for i, row in enumerate(rows, start=2):
-        image = row["image"].strip()
-        image_path = str(path.parent / image) if not Path(image).is_absolute() else image
+        image, image_path = _row_image_path(folder, row)
         loaded, cam = _camera_for(image_path, args.focal_px, None, None, None, args.camera)
         if camera is not None and (cam.width_px, cam.height_px) != (camera.width_px, camera.height_px):
             raise InputError(f"manifest line {i}: {image} is {cam.width_px}x{cam.height_px}, the others are not")
         camera = cam
-        up = tuple(float(row[k]) if (row.get(k) or "").strip() else d for k, d in (("up_x", 0.0), ("up_y", 0.0), ("up_z", 1.0)))
+        up = tuple(_row_float(row, k) if _row_float(row, k) is not None else d for k, d in (("up_x", 0.0), ("up_y", 0.0), ("up_z", 1.0)))
         stars = detect_stars(loaded.pixels, saturation_adu=loaded.saturation_adu)
         frames.append(CalibrationFrame(stars, parse_utc_ns(row["utc"].strip()), up))
     cal = calibrate_camera(frames, camera, default_solver(args.solver), fit=tuple(fit))
