@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -137,13 +138,23 @@ def asi178mm_16mm_camera(dist_coeffs: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0
 
 def hot_pixel_pattern(sensor: SensorModel, width_px: int, height_px: int) -> tuple[np.ndarray, np.ndarray]:
     """Fixed hot-pixel pattern: (flat pixel index, dark rate e-/s), the same for every frame."""
-    n_pix = int(width_px) * int(height_px)
-    n_hot = int(round(sensor.hot_pixel_fraction * n_pix))
-    if n_hot == 0 or sensor.hot_pixel_mean_e_per_s == 0:
+    return _hot_pixel_pattern(
+        sensor.hot_pixel_fraction, sensor.hot_pixel_mean_e_per_s, sensor.hot_pixel_seed, int(width_px), int(height_px)
+    )
+
+
+@lru_cache(maxsize=4)
+def _hot_pixel_pattern(fraction: float, mean_e_per_s: float, seed: int, width_px: int, height_px: int):
+    # cached: drawing it costs ~20 ms of a frame, and it is the same for every frame
+    n_pix = width_px * height_px
+    n_hot = int(round(fraction * n_pix))
+    if n_hot == 0 or mean_e_per_s == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0)
-    pattern_rng = np.random.default_rng(sensor.hot_pixel_seed)
+    pattern_rng = np.random.default_rng(seed)
     index = np.sort(pattern_rng.choice(n_pix, size=n_hot, replace=False)).astype(np.int64)
-    rate = pattern_rng.exponential(sensor.hot_pixel_mean_e_per_s, size=n_hot)
+    rate = pattern_rng.exponential(mean_e_per_s, size=n_hot)
+    index.setflags(write=False)
+    rate.setflags(write=False)
     return index, rate
 
 
