@@ -312,6 +312,82 @@ def _cmd_solver_db(args) -> int:
     return 0
 
 
+def _add_simulate(sub) -> None:
+    p = sub.add_parser(
+        "simulate",
+        help="write a simulated flight (IMU, star-camera frames, GNSS truth) as an MCAP flight log",
+        description="Simulate a flight on the rotating WGS84 Earth with ground truth and write it as MCAP "
+        "with ROS 2 messages (docs/flight_log.md). Deterministic for a seed.",
+    )
+    p.add_argument("-o", "--output", required=True, help="MCAP file to write")
+    p.add_argument("--profile", choices=("small_drone", "fixed_wing", "ship"), default="fixed_wing")
+    p.add_argument("--duration-s", type=float, default=600.0)
+    p.add_argument("--start", default="2025-11-24T20:00:00Z", help="UTC start with a zone")
+    p.add_argument("--lat-deg", type=float, default=47.0, help="start latitude (geodetic)")
+    p.add_argument("--lon-deg", type=float, default=8.0, help="start longitude")
+    p.add_argument("--heading-deg", type=float, default=0.0)
+    p.add_argument("--imu-grade", choices=("consumer_mems", "tactical", "navigation", "ideal"), default="tactical")
+    p.add_argument("--imu-rate-hz", type=float, default=100.0)
+    p.add_argument("--frame-rate-hz", type=float, default=1.0, help="0 = no frames")
+    p.add_argument("--exposure-s", type=float, default=0.5)
+    p.add_argument("--binning", type=int, choices=(1, 2), default=1, help="2 = 2x2 binned frames (1548x1040)")
+    p.add_argument("--frame-format", choices=("raw", "png"), default="raw", help="sensor_msgs/Image or CompressedImage png")
+    p.add_argument("--cloud-gap", action="append", default=[], metavar="START_S:DURATION_S",
+                   help="overcast window (repeatable)")
+    p.add_argument("--clock-offset-s", type=float, default=0.0, help="error of the frame time stamps")
+    p.add_argument("--frame-jitter-s", type=float, default=0.001)
+    p.add_argument("--deflection-arcsec", default="0,0", help="deflection of the vertical xi(north),eta(east)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--workers", type=int, default=2, help="frame-rendering processes")
+    p.set_defaults(func=_cmd_simulate)
+
+
+def _cmd_simulate(args) -> int:
+    from starfusion.errors import InputError
+    from starfusion.sim.simulate import SimulationConfig, simulate_flight
+    from starfusion.timeutil import parse_utc_ns
+
+    gaps = []
+    for g in args.cloud_gap:
+        vals = _floats(g.replace(":", ","), (2,), "--cloud-gap")
+        gaps.append((vals[0], vals[1]))
+    xi, eta = _floats(args.deflection_arcsec, (2,), "--deflection-arcsec")
+    if args.duration_s > 24 * 3600:
+        raise InputError("--duration-s: pass at most 86400 s")
+    cfg = SimulationConfig(
+        profile=args.profile, duration_s=args.duration_s, start_utc_ns=parse_utc_ns(args.start),
+        start_latitude_deg=args.lat_deg, start_longitude_deg=args.lon_deg, start_heading_deg=args.heading_deg,
+        imu_grade=args.imu_grade, imu_rate_hz=args.imu_rate_hz, frame_rate_hz=args.frame_rate_hz,
+        exposure_s=args.exposure_s, binning=args.binning, frame_format=args.frame_format, cloud_gaps=tuple(gaps),
+        clock_offset_s=args.clock_offset_s, frame_jitter_s=args.frame_jitter_s, deflection_xi_arcsec=xi,
+        deflection_eta_arcsec=eta, seed=args.seed, workers=args.workers,
+    )
+    s = simulate_flight(cfg, args.output)
+    print(f"wrote {s.path}: {s.duration_s:.0f} s {args.profile}, {s.frames} frames, {s.imu_samples} IMU samples, "
+          f"{s.gnss_samples} GNSS fixes, {s.file_size_bytes / 1e6:.1f} MB in {s.wall_time_s:.1f} s "
+          f"({s.real_time_factor:.1f}x real time)")
+    return 0
+
+
+def _add_log_info(sub) -> None:
+    p = sub.add_parser("log-info", help="summarise a flight log (topics, rates, issues found while reading)",
+                       description="Exit status 1 when the reader lost or dropped data (see docs/flight_log.md).")
+    p.add_argument("log", help="MCAP flight log")
+    p.set_defaults(func=_cmd_log_info)
+
+
+def _cmd_log_info(args) -> int:
+    from starfusion.flightlog.mcap_io import read_flight_log
+    from starfusion.flightlog.summary import summarize
+    from starfusion.flightlog.types import LOSS_KINDS
+
+    log = read_flight_log(args.log)
+    print(summarize(log))
+    # 1 only when data was lost or dropped; informational issues (e.g. rosbag2's
+    # receive-time log_time) are printed but do not fail
+    return 1 if any(i.kind in LOSS_KINDS for i in log.issues) else 0
+
+
 def _add_demo(sub) -> None:
     p = sub.add_parser("demo", help="run the built-in demonstration on generated frames")
     p.add_argument("--out-dir", default="out/demo", help="where the generated frames and manifest go (default out/demo)")
@@ -327,7 +403,9 @@ def _cmd_demo(args) -> int:
     return 0
 
 
-COMMANDS: tuple[Callable, ...] = (_add_zenith, _add_fix, _add_calibrate, _add_solver_db, _add_demo)
+COMMANDS: tuple[Callable, ...] = (
+    _add_zenith, _add_fix, _add_calibrate, _add_solver_db, _add_simulate, _add_log_info, _add_demo,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

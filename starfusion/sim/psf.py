@@ -50,6 +50,23 @@ def render_stamps(
     if n_star == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0)
     reach = _STAMP_SIGMAS * sigma_px
+    if n_sub > 1:
+        # A long trail fills little of its bounding box: draw its sub-steps as
+        # separate small stamps instead of one outer product over the box.
+        box = (np.ptp(x, axis=1) + 2 * reach + 2) * (np.ptp(y, axis=1) + 2 * reach + 2)
+        long_trail = box > n_sub * (2 * reach + 2) ** 2
+        if long_trail.any():
+            parts = [
+                render_stamps(x[long_trail].reshape(-1), y[long_trail].reshape(-1),
+                              np.repeat(flux[long_trail] / n_sub, n_sub), sigma_px, width_px, height_px)
+            ]
+            if (~long_trail).any():
+                parts.append(render_stamps(x[~long_trail], y[~long_trail], flux[~long_trail], sigma_px, width_px, height_px))
+            index = np.concatenate([p[0] for p in parts])
+            value = np.concatenate([p[1] for p in parts])
+            summed = np.bincount(index, weights=value, minlength=int(width_px) * int(height_px))
+            unique = np.flatnonzero(summed)
+            return unique, summed[unique]
     x0 = np.floor(x.min(axis=1) - reach).astype(np.int64)
     y0 = np.floor(y.min(axis=1) - reach).astype(np.int64)
     nx = (np.ceil(x.max(axis=1) + reach).astype(np.int64) - x0 + 1)

@@ -377,6 +377,7 @@ def _geometry(
     mag_limit_g: float | None,
     reach_px: float,
     with_motion: bool,
+    psf_sigma_px: float | None = None,
 ) -> _Geometry:
     obstime = astropy_time_from_utc_ns(scene.t_utc_ns)
     w, h = camera.width_px, camera.height_px
@@ -456,7 +457,9 @@ def _geometry(
         keep &= ok_end.all(axis=0)
         path_px = np.hypot(x_end[0] - x_mid, y_end[0] - y_mid) + np.hypot(x_end[1] - x_mid, y_end[1] - y_mid)
         path_max = float(np.max(np.where(keep, path_px, 0.0), initial=0.0))
-        n_sub = int(min(_MAX_SUBSTEPS, max(1, math.ceil(path_max / _MAX_SUBSTEP_PX))))
+        # sub-steps at most half a PSF sigma apart: the summed trail is then smooth to < 1 %
+        step_px = min(_MAX_SUBSTEP_PX * 2.4, 0.5 * psf_sigma_px) if psf_sigma_px else _MAX_SUBSTEP_PX
+        n_sub = int(min(_MAX_SUBSTEPS, max(1, math.ceil(path_max / step_px))))
     else:
         n_sub = 1
     idx = np.flatnonzero(keep)
@@ -569,7 +572,7 @@ def render_frame(
         catalog = load_catalog()
     w, h = camera.width_px, camera.height_px
     reach_px = 5.0 * sensor.psf_sigma_px + 1.0
-    geo = _geometry(scene, camera, catalog, mag_limit_g, reach_px, with_motion=True)
+    geo = _geometry(scene, camera, catalog, mag_limit_g, reach_px, with_motion=True, psf_sigma_px=sensor.psf_sigma_px)
     st = geo.stars
     mag = catalog.mag_g[st.catalog_index]
     flux_e = (
@@ -578,8 +581,16 @@ def render_frame(
         * 10.0 ** (-0.4 * scene.extinction_mag_per_airmass * airmass(st.alt_rad))
         * cloud_transmission_at(scene, w, h, st.x_px, st.y_px)
     )
-    star_index, star_e = render_stamps(st.x_sub_px, st.y_sub_px, flux_e, sensor.psf_sigma_px, w, h)
     background_e = (sky_background_e_per_px_s(scene, camera, sensor) + sensor.dark_current_e_per_s) * scene.exposure_s
+    # Long trails (a swaying ship) spread faint stars below the noise; skip drawing
+    # those (their truth stays in the result): a star whose peak pixel would get
+    # < 20 % of one sigma of the background noise is far below any detection
+    # threshold, and drawing thousands of such trails costs seconds per frame.
+    trail_px = np.hypot(np.ptp(st.x_sub_px, axis=1), np.ptp(st.y_sub_px, axis=1))
+    psf_area_px = 2.0 * math.pi * sensor.psf_sigma_px**2
+    peak_e = flux_e / psf_area_px / np.maximum(1.0, trail_px / (2.5 * sensor.psf_sigma_px))
+    drawn = peak_e >= 0.2 * math.sqrt(background_e + sensor.read_noise_e**2)
+    star_index, star_e = render_stamps(st.x_sub_px[drawn], st.y_sub_px[drawn], flux_e[drawn], sensor.psf_sigma_px, w, h)
     image = expose(sensor, w, h, scene.exposure_s, background_e, star_index, star_e, rng)
 
     in_image = (st.x_px >= -0.5) & (st.x_px < w - 0.5) & (st.y_px >= -0.5) & (st.y_px < h - 0.5)

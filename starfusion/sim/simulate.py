@@ -1,0 +1,278 @@
+"""`starfusion simulate`: a flight with ground truth, written as an MCAP flight log.
+
+Joins the pieces: trajectory truth (``sim.flight``) -> IMU samples
+(``sim.imu``) -> star-camera frames rendered at the true camera attitude with
+motion smear (``sim.sky``) -> GNSS truth -> ``flightlog.FlightLogWriter``.
+Messages are written in time order and the file is flushed every few frames,
+so an interrupted run leaves a readable log. Deterministic for a seed: every
+frame has its own random stream, so parallel rendering gives the same file.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from starfusion import earth
+from starfusion.camera import CameraModel
+from starfusion.errors import InputError
+from starfusion.timeutil import NS_PER_S
+
+Progress = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    """What to fly and how the sensors behave (DESIGN.md section 6 defaults).
+
+    frame_rate_hz 0 writes no frames (IMU/GNSS only). cloud_gaps: (start_s,
+    duration_s) windows with overcast (stars hidden). clock_offset_s and
+    frame_jitter_s: error of the frame stamps (stamp = true mid-exposure +
+    offset + jitter). deflection_*_arcsec: deflection of the vertical applied
+    to gravity and to the sky seen (the plumb line defines the zenith).
+    binning: 1 or 2 (2x2 binning of the star camera: a quarter of the pixels).
+    """
+
+    profile: str = "fixed_wing"
+    duration_s: float = 600.0
+    start_utc_ns: int = 1_764_000_000 * NS_PER_S  # 2025-11-24T16:00:00Z; pass your own
+    start_latitude_deg: float = 47.0
+    start_longitude_deg: float = 8.0
+    start_heading_deg: float = 0.0
+    start_height_m: float = 0.0
+    imu_grade: str = "tactical"
+    imu_rate_hz: float = 100.0
+    frame_rate_hz: float = 1.0
+    exposure_s: float = 0.5
+    gnss_rate_hz: float = 10.0
+    truth_rate_hz: float = 10.0
+    camera_misalignment_deg: float = 0.1
+    clock_offset_s: float = 0.0
+    frame_jitter_s: float = 0.001
+    cloud_gaps: tuple[tuple[float, float], ...] = ()
+    deflection_xi_arcsec: float = 0.0
+    deflection_eta_arcsec: float = 0.0
+    binning: int = 1
+    frame_format: str = "raw"
+    seed: int = 1
+    workers: int = 2
+
+    def __post_init__(self) -> None:
+        for name in ("duration_s", "imu_rate_hz", "exposure_s", "gnss_rate_hz", "truth_rate_hz"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise InputError(f"{name}={v}: pass a positive number")
+        if not (math.isfinite(self.frame_rate_hz) and 0 <= self.frame_rate_hz <= 10):
+            raise InputError(f"frame_rate_hz={self.frame_rate_hz}: pass 0 (no frames) to 10 Hz")
+        if self.frame_rate_hz and self.exposure_s >= 1.0 / self.frame_rate_hz:
+            raise InputError(f"exposure {self.exposure_s} s does not fit a {self.frame_rate_hz} Hz frame rate")
+        if self.binning not in (1, 2):
+            raise InputError(f"binning={self.binning}: pass 1 or 2")
+        for start, dur in self.cloud_gaps:
+            if not (start >= 0 and dur > 0):
+                raise InputError(f"cloud gap ({start}, {dur}): pass start_s >= 0 and duration_s > 0")
+        if int(self.workers) < 1:
+            raise InputError(f"workers={self.workers}: pass 1 or more")
+
+
+@dataclass(frozen=True)
+class SimulationSummary:
+    path: str
+    duration_s: float
+    frames: int
+    imu_samples: int
+    gnss_samples: int
+    wall_time_s: float
+    file_size_bytes: int
+    body_R_cam: np.ndarray = field(repr=False)
+
+    @property
+    def real_time_factor(self) -> float:
+        return self.duration_s / self.wall_time_s
+
+
+def stderr_progress(message: str) -> None:
+    print(f"\r{message}", end="", file=sys.stderr, flush=True)
+
+
+def camera_for(binning: int) -> tuple[CameraModel, object]:
+    """The ZWO ASI178MM + 16 mm star camera (binned 2x2 on request) and its sensor model."""
+    from dataclasses import replace
+
+    from starfusion.sim import SensorModel
+
+    sensor = SensorModel()
+    if binning == 2:
+        # 2x2 binning: 4.8 um pixels, 4x the charge per pixel, same read noise per read
+        sensor = replace(sensor, name=sensor.name + ", 2x2 binned", width_px=sensor.width_px // 2,
+                         height_px=sensor.height_px // 2, pixel_pitch_um=sensor.pixel_pitch_um * 2,
+                         full_well_e=sensor.full_well_e * 4, psf_sigma_px=sensor.psf_sigma_px / 2)
+    return sensor.camera_model(), sensor
+
+
+# --- frame rendering (runs in worker processes) ---------------------------------
+
+_WORKER: dict = {}
+
+
+def _render_job(job):
+    from starfusion.sim import SkyScene, render_frame
+
+    scene_kwargs, seed_seq = job
+    camera, sensor = _WORKER["camera"], _WORKER["sensor"]
+    scene = SkyScene(**scene_kwargs)
+    frame = render_frame(scene, camera, sensor, np.random.default_rng(seed_seq))
+    return frame.image
+
+
+def _worker_init(camera, sensor):
+    _WORKER["camera"] = camera
+    _WORKER["sensor"] = sensor
+
+
+def _frame_scene(cfg: SimulationConfig, traj, mount, t_s: float, t_ns: int, clouded: bool) -> dict:
+    truth = traj.sample(np.array([t_s]))
+    lat, lon, h = float(truth.latitude_deg[0]), float(truth.longitude_deg[0]), float(truth.height_m[0])
+    ecef_R_body = truth.ecef_R_body[0]
+    # the camera sees the sky about the plumb line: astronomical = geodetic + deflection
+    lat_astro = lat + cfg.deflection_xi_arcsec / 3600.0
+    lon_astro = lon + cfg.deflection_eta_arcsec / 3600.0 / math.cos(math.radians(lat))
+    enu_R_cam = earth.ecef_R_enu(lat_astro, lon_astro).T @ ecef_R_body @ mount.body_R_cam
+    # rate relative to the Earth: the renderer adds the sky's diurnal motion itself
+    omega_rel_body = truth.omega_ib_body_rad_s[0] - ecef_R_body.T @ earth.EARTH_RATE_ECEF_RAD_S
+    omega_cam = mount.body_R_cam.T @ omega_rel_body
+    kwargs = dict(
+        t_utc_ns=int(t_ns), latitude_deg=lat_astro, longitude_deg=(lon_astro + 180.0) % 360.0 - 180.0, height_m=h,
+        enu_R_cam=enu_R_cam, exposure_s=cfg.exposure_s, angular_velocity_cam_rad_s=omega_cam,
+        pressure_hpa=1013.25 * math.exp(-max(h, 0.0) / 8434.5),
+    )
+    if clouded:
+        kwargs.update(cloud_cover_fraction=1.0, cloud_transmission=0.003)
+    return kwargs
+
+
+def simulate_flight(config: SimulationConfig, path: str | os.PathLike, *, progress: Progress | None = stderr_progress) -> SimulationSummary:
+    """Simulate ``config`` and write the flight log to ``path`` (docs/flight_log.md)."""
+    from starfusion.flightlog.types import CameraInfo, StaticTransform
+    from starfusion.flightlog.writer import FlightLogWriter
+    from starfusion.sim.flight import make_trajectory
+    from starfusion.sim.imu import camera_mount, synthesize_imu
+
+    t_wall = time.perf_counter()
+    cfg = config
+    root = np.random.SeedSequence(cfg.seed)
+    ss_imu, ss_mount, ss_stamp, ss_frames = root.spawn(4)
+    gravity = earth.GravityModel(cfg.deflection_xi_arcsec, cfg.deflection_eta_arcsec)
+    traj = make_trajectory(cfg.profile, cfg.duration_s, cfg.start_latitude_deg, cfg.start_longitude_deg,
+                           cfg.start_heading_deg, cfg.seed, t0_utc_ns=cfg.start_utc_ns, start_height_m=cfg.start_height_m)
+    imu = synthesize_imu(traj, cfg.imu_rate_hz, cfg.imu_grade, np.random.default_rng(ss_imu), gravity=gravity)
+    mount = camera_mount(np.random.default_rng(ss_mount), cfg.camera_misalignment_deg)
+    camera, sensor = camera_for(cfg.binning)
+
+    # frames: true mid-exposure times, from one exposure after the start
+    if cfg.frame_rate_hz > 0:
+        t_frames = np.arange(cfg.exposure_s, cfg.duration_s - cfg.exposure_s / 2, 1.0 / cfg.frame_rate_hz)
+    else:
+        t_frames = np.zeros(0)
+    stamp_rng = np.random.default_rng(ss_stamp)
+    stamp_err_s = cfg.clock_offset_s + cfg.frame_jitter_s * stamp_rng.standard_normal(len(t_frames))
+    frame_seeds = ss_frames.spawn(len(t_frames))
+    clouded = [any(s <= t < s + d for s, d in cfg.cloud_gaps) for t in t_frames]
+
+    t_gnss = np.arange(0.0, cfg.duration_s + 1e-9, 1.0 / cfg.gnss_rate_hz)
+    gnss = traj.sample(t_gnss)
+    t_truth = np.arange(0.0, cfg.duration_s + 1e-9, 1.0 / cfg.truth_rate_hz)
+    truth = traj.sample(t_truth)
+    bias_idx = np.clip(np.searchsorted(imu.t_s, t_truth), 0, len(imu.t_s) - 1)
+    t0 = int(cfg.start_utc_ns)
+
+    def ns(t_s):
+        return t0 + np.round(np.asarray(t_s) * NS_PER_S).astype(np.int64)
+
+    meta = {k: v for k, v in asdict(cfg).items()}
+    with FlightLogWriter(path, frame_format=cfg.frame_format, metadata={"simulation": meta}) as log:
+        from starfusion.strapdown import quat_wxyz_from_matrix
+
+        log.write_truth_metadata(
+            imu_grade=cfg.imu_grade, body_R_cam=mount.body_R_cam, camera_misalignment_cam_rad=mount.misalignment_cam_rad,
+            clock_offset_s=cfg.clock_offset_s, frame_jitter_s=cfg.frame_jitter_s, seed=cfg.seed, profile=cfg.profile,
+            deflection_xi_arcsec=cfg.deflection_xi_arcsec, deflection_eta_arcsec=cfg.deflection_eta_arcsec,
+            accel_turn_on_bias_m_s2=imu.errors.accel_turn_on_bias_m_s2, gyro_turn_on_bias_rad_s=imu.errors.gyro_turn_on_bias_rad_s,
+            accel_scale_factor=imu.errors.accel_scale_factor, gyro_scale_factor=imu.errors.gyro_scale_factor,
+            camera=camera.to_dict(), frame_true_t_ns=[int(x) for x in ns(t_frames)],
+        )
+        log.write_camera_info(t0, CameraInfo.from_camera_model(camera))
+        log.write_static_transforms(t0, [
+            StaticTransform.from_rotation("body", "star_camera", mount.body_R_cam),
+            StaticTransform.from_rotation("body", "imu", np.eye(3)),
+        ])
+        cursor = {"imu": 0, "gnss": 0, "truth": 0}
+        imu_ns = imu.t_utc_ns
+        gnss_ns, truth_ns = ns(t_gnss), ns(t_truth)
+        q_truth = quat_wxyz_from_matrix(truth.ecef_R_body)
+
+        def write_until(t_end_ns: int) -> None:
+            i = cursor["imu"]
+            while i < len(imu_ns) and imu_ns[i] <= t_end_ns:
+                log.write_imu(int(imu_ns[i]), imu.accel_body_m_s2[i], imu.gyro_body_rad_s[i])
+                i += 1
+            cursor["imu"] = i
+            j = cursor["gnss"]
+            while j < len(gnss_ns) and gnss_ns[j] <= t_end_ns:
+                log.write_gnss(int(gnss_ns[j]), gnss.latitude_deg[j], gnss.longitude_deg[j], gnss.height_m[j],
+                               np.diag([0.01, 0.01, 0.04]))
+                j += 1
+            cursor["gnss"] = j
+            k = cursor["truth"]
+            while k < len(truth_ns) and truth_ns[k] <= t_end_ns:
+                b = bias_idx[k]
+                log.write_truth(int(truth_ns[k]), truth.position_ecef_m[k], truth.velocity_ecef_m_s[k], q_truth[k],
+                                imu.accel_bias_body_m_s2[b], imu.gyro_bias_body_rad_s[b])
+                k += 1
+            cursor["truth"] = k
+
+        jobs = (
+            (_frame_scene(cfg, traj, mount, float(t), int(ns(t)), clouded[n]), frame_seeds[n])
+            for n, t in enumerate(t_frames)
+        )
+        stamps = ns(t_frames + stamp_err_s)
+        if cfg.workers > 1 and len(t_frames) > 1:
+            import multiprocessing as mp
+
+            pool = mp.get_context("fork").Pool(int(cfg.workers), initializer=_worker_init, initargs=(camera, sensor))
+            images = pool.imap(_render_job, jobs, chunksize=1)
+        else:
+            pool = None
+            _worker_init(camera, sensor)
+            images = map(_render_job, jobs)
+        try:
+            last = time.perf_counter()
+            for n, image in enumerate(images):
+                write_until(int(stamps[n]))
+                log.write_frame(int(stamps[n]), image, exposure_s=cfg.exposure_s)
+                if n % 10 == 9:
+                    log.flush()
+                if progress and (time.perf_counter() - last > 1.0 or n == len(t_frames) - 1):
+                    last = time.perf_counter()
+                    done_s = float(t_frames[n])
+                    rate = done_s / max(last - t_wall, 1e-9)
+                    progress(f"simulate: frame {n + 1}/{len(t_frames)}, {done_s:.0f}/{cfg.duration_s:.0f} s flown, "
+                             f"{rate:.1f}x real time")
+        finally:
+            if pool is not None:
+                pool.terminate()
+        write_until(t0 + int(cfg.duration_s * NS_PER_S) + 1)
+    if progress:
+        progress("\n")
+    return SimulationSummary(
+        path=str(path), duration_s=cfg.duration_s, frames=len(t_frames), imu_samples=len(imu.t_s),
+        gnss_samples=len(t_gnss), wall_time_s=time.perf_counter() - t_wall, file_size_bytes=Path(path).stat().st_size,
+        body_R_cam=mount.body_R_cam,
+    )
