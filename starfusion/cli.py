@@ -320,6 +320,7 @@ def _add_simulate(sub) -> None:
         "with ROS 2 messages (docs/flight_log.md). Deterministic for a seed.",
     )
     p.add_argument("-o", "--output", required=True, help="MCAP file to write")
+    p.add_argument("--config", default=None, help="JSON manifest (e.g. datasets/sample_flight.json); replaces the flags below")
     p.add_argument("--profile", choices=("small_drone", "fixed_wing", "ship"), default="fixed_wing")
     p.add_argument("--duration-s", type=float, default=600.0)
     p.add_argument("--start", default="2025-11-24T20:00:00Z", help="UTC start with a zone")
@@ -344,9 +345,11 @@ def _add_simulate(sub) -> None:
 
 def _cmd_simulate(args) -> int:
     from starfusion.errors import InputError
-    from starfusion.sim.simulate import SimulationConfig, simulate_flight
+    from starfusion.sim.simulate import SimulationConfig, config_from_json, simulate_flight
     from starfusion.timeutil import parse_utc_ns
 
+    if args.config:
+        return _report_simulation(simulate_flight(config_from_json(args.config), args.output))
     gaps = []
     for g in args.cloud_gap:
         vals = _floats(g.replace(":", ","), (2,), "--cloud-gap")
@@ -362,8 +365,11 @@ def _cmd_simulate(args) -> int:
         clock_offset_s=args.clock_offset_s, frame_jitter_s=args.frame_jitter_s, deflection_xi_arcsec=xi,
         deflection_eta_arcsec=eta, seed=args.seed, workers=args.workers,
     )
-    s = simulate_flight(cfg, args.output)
-    print(f"wrote {s.path}: {s.duration_s:.0f} s {args.profile}, {s.frames} frames, {s.imu_samples} IMU samples, "
+    return _report_simulation(simulate_flight(cfg, args.output))
+
+
+def _report_simulation(s) -> int:
+    print(f"wrote {s.path}: {s.duration_s:.0f} s, {s.frames} frames, {s.imu_samples} IMU samples, "
           f"{s.gnss_samples} GNSS fixes, {s.file_size_bytes / 1e6:.1f} MB in {s.wall_time_s:.1f} s "
           f"({s.real_time_factor:.1f}x real time)")
     return 0

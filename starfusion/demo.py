@@ -119,10 +119,48 @@ def run_frames(out: TextIO, out_dir: Path, seed: int = 1) -> list[dict]:
     return records
 
 
+SAMPLE_FLIGHT = Path(__file__).resolve().parents[1] / "datasets" / "sample_flight.json"
+
+
+def run_sample_flight(out: TextIO, out_dir: Path, every: int = 10) -> list[float]:
+    """Simulate the sample flight (datasets/sample_flight.json) and fix some of its frames."""
+    from starfusion.flightlog import read_flight_log
+    from starfusion.fix import zenith_fix
+    from starfusion.sim.simulate import config_from_json, simulate_flight, truth_at
+
+    cfg = config_from_json(SAMPLE_FLIGHT)
+    path = out_dir / "sample_flight.mcap"
+    out.write(f"Part 2: the sample flight ({SAMPLE_FLIGHT.name}: {cfg.duration_s:.0f} s {cfg.profile}, "
+              f"{cfg.imu_grade} IMU) simulated to {path}\n")
+    s = simulate_flight(cfg, path, progress=None)
+    out.write(f"  {s.frames} frames, {s.imu_samples} IMU samples, {s.gnss_samples} GNSS fixes, "
+              f"{s.file_size_bytes / 1e6:.0f} MB in {s.wall_time_s:.1f} s ({s.real_time_factor:.1f}x real time)\n")
+    log = read_flight_log(path)
+    camera = log.camera_info.to_camera_model()
+    errors, refused = [], []
+    for frame in log.frames():
+        if frame.index % every:
+            continue
+        lat, lon, _, up_cam = truth_at(log, frame.t_ns)
+        fix = zenith_fix(frame.image, frame.t_ns, camera, up_cam=up_cam)
+        if fix.ok:
+            en, ee = _error_ne_m(lat, lon, fix.latitude_deg, fix.longitude_deg)
+            errors.append(float(np.hypot(en, ee)))
+        else:
+            refused.append(f"frame {frame.index}: {fix.reason}")
+    out.write(f"  zenith fixes of every {every}th frame with the true vertical: {len(errors)} fixed, errors "
+              + ", ".join(f"{e:.0f}" for e in errors) + " m (2x2 binned frames: ~1\" = 30 m)\n")
+    for r in refused:
+        out.write(f"  refused {r}\n")
+    out.write(f"  inspect it: starfusion log-info {path}  (or open it in Foxglove)\n\n")
+    return errors
+
+
 def run_demo(out: TextIO, out_dir: Path = Path("out/demo")) -> None:
     out.write("starfusion demo\n\n")
     run_frames(out, out_dir)
-    out.write("Part 2: zenith reduction alone, rigorous (ERFA + IERS) vs. the paper's USNO method\n")
+    run_sample_flight(out, out_dir)
+    out.write("Part 3: zenith reduction alone, rigorous (ERFA + IERS) vs. the paper's USNO method\n")
     out.write(f"direction sigma {SIGMA_ARCSEC}\" per axis, clock sigma {TIME_SIGMA_S * 1e3:.0f} ms\n\n")
     header = f"{'case':28s} {'UTC':20s} {'RA zenith':>10s} {'Dec':>9s} | {'rigorous err':>12s} {'1-sigma N/E':>13s} | {'paper N err':>11s} {'paper E err':>11s}"
     out.write(header + "\n" + "-" * len(header) + "\n")

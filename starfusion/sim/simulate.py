@@ -61,6 +61,7 @@ class SimulationConfig:
     deflection_eta_arcsec: float = 0.0
     binning: int = 1
     frame_format: str = "raw"
+    compression: str = "zstd"
     seed: int = 1
     workers: int = 2
 
@@ -98,6 +99,40 @@ class SimulationSummary:
         return self.duration_s / self.wall_time_s
 
 
+def config_from_json(source) -> SimulationConfig:
+    """A SimulationConfig from a JSON manifest (datasets/sample_flight.json): its fields,
+    with ``start_utc`` as ISO 8601 text; ``name`` and ``description`` are ignored."""
+    import json
+    from dataclasses import fields
+
+    from starfusion.timeutil import parse_utc_ns
+
+    try:
+        data = json.load(source) if hasattr(source, "read") else json.loads(Path(source).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise InputError(f"simulation config {source}: cannot read it as JSON ({exc})") from exc
+    data = {k: v for k, v in data.items() if k not in ("name", "description")}
+    if "start_utc" in data:
+        data["start_utc_ns"] = parse_utc_ns(data.pop("start_utc"))
+    known = {f.name for f in fields(SimulationConfig)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise InputError(f"simulation config {source}: unknown key(s) {unknown}; see SimulationConfig")
+    if "cloud_gaps" in data:
+        data["cloud_gaps"] = tuple(tuple(g) for g in data["cloud_gaps"])
+    return SimulationConfig(**data)
+
+
+def truth_at(log, t_ns: int) -> tuple[float, float, float, np.ndarray]:
+    """Geodetic truth (lat_deg, lon_deg, height_m) nearest ``t_ns`` in a simulated log, and the
+    true zenith in the camera frame (from the truth attitude and the log's body->star_camera)."""
+    k = int(np.argmin(np.abs(log.truth.t_ns - int(t_ns))))
+    cam_R = log.truth.ecef_R_body[k] @ log.transform("body", "star_camera").parent_R_child
+    lat, lon, h = earth.geodetic_from_ecef(log.truth.position_ecef_m[k])
+    up_cam = cam_R.T @ (earth.ecef_R_enu(lat, lon) @ np.array([0.0, 0.0, 1.0]))
+    return float(lat), float(lon), float(h), up_cam
+
+
 def stderr_progress(message: str) -> None:
     print(f"\r{message}", end="", file=sys.stderr, flush=True)
 
@@ -120,6 +155,9 @@ def camera_for(binning: int) -> tuple[CameraModel, object]:
 # --- frame rendering (runs in worker processes) ---------------------------------
 
 _WORKER: dict = {}
+# Set (by the CLI and benchmarks) before numpy loads: each rendering process
+# then runs single-threaded instead of oversubscribing the cores.
+THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def _render_job(job):
@@ -197,7 +235,8 @@ def simulate_flight(config: SimulationConfig, path: str | os.PathLike, *, progre
         return t0 + np.round(np.asarray(t_s) * NS_PER_S).astype(np.int64)
 
     meta = {k: v for k, v in asdict(cfg).items()}
-    with FlightLogWriter(path, frame_format=cfg.frame_format, metadata={"simulation": meta}) as log:
+    with FlightLogWriter(path, frame_format=cfg.frame_format, compression=cfg.compression,
+                         metadata={"simulation": meta}) as log:
         from starfusion.strapdown import quat_wxyz_from_matrix
 
         log.write_truth_metadata(
