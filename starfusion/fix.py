@@ -25,7 +25,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from typing import IO, TYPE_CHECKING
 
 import erfa
 import numpy as np
@@ -36,6 +36,9 @@ from starfusion.reduction import ARCSEC_TO_RAD, site_from_icrs_zenith
 from starfusion.solvers.base import PlateSolution, PlateSolver
 from starfusion.stars import StarList
 from starfusion.timeutil import as_utc_ns_array, astropy_time_from_utc_ns
+
+if TYPE_CHECKING:
+    from starfusion.imageio import LoadedImage
 
 RAD_TO_ARCSEC = 1.0 / ARCSEC_TO_RAD
 

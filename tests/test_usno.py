@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from starfusion import iers
-from starfusion.reduction import _utc_jd, icrs_zenith_from_site, site_from_icrs_zenith
+from starfusion.reduction import icrs_zenith_from_site, site_from_icrs_zenith
 from starfusion.timeutil import astropy_time_from_utc_ns, parse_utc_ns
 from starfusion.usno import gast_usno_hours
 

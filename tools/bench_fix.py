@@ -31,7 +31,7 @@ import numpy as np
 
 from starfusion.detect import detect_stars
 from starfusion.errors import DependencyMissingError, EarthOrientationWarning
-from starfusion.fix import FixOptions, ZenithFix, default_solver, zenith_fix
+from starfusion.fix import ZenithFix, default_solver, zenith_fix
 from starfusion.imageio import read_image
 from starfusion.reduction import radii_of_curvature_m, site_from_icrs_zenith
 from starfusion.sim import (

@@ -17,7 +17,7 @@ import numpy as np
 from starfusion.camera import CameraModel
 from starfusion.catalog import StarCatalog, load_catalog
 from starfusion.errors import InputError
-from starfusion.sim.sky import SkyScene, _check_inputs, _geometry
+from starfusion.sim.sky import SkyScene, _check_inputs, _geometry, _truth_fields
 
 
 @dataclass(frozen=True)
@@ -133,26 +133,9 @@ def render_planetarium(
     image[lit] = np.rint(bg[None, :] + level[:, None] * (fg - bg)[None, :]).astype(np.uint8)
     image = image.reshape(h, w, 3)
 
-    in_image = (st.x_px >= -0.5) & (st.x_px < w - 0.5) & (st.y_px >= -0.5) & (st.y_px < h - 0.5)
-    z = geo.zenith_icrs
     return PlanetariumFrame(
         image=image,
-        x_px=st.x_px,
-        y_px=st.y_px,
-        mag_g=mag,
         radius_px=radius,
-        source_id=catalog.source_id[st.catalog_index],
-        ra_deg=st.ra_deg,
-        dec_deg=st.dec_deg,
-        alt_deg=np.degrees(st.alt_rad),
-        az_deg=np.degrees(st.az_rad),
-        in_image=in_image,
-        up_cam=scene.up_cam,
-        zenith_icrs=z,
-        zenith_ra_deg=float(np.degrees(np.arctan2(z[1], z[0])) % 360.0),
-        zenith_dec_deg=float(np.degrees(np.arcsin(np.clip(z[2], -1.0, 1.0)))),
-        icrs_R_cam=geo.icrs_R_cam,
-        scene=scene,
-        camera=camera,
+        **_truth_fields(scene, camera, catalog, geo, mag),
         render_time_ms=(time.perf_counter() - t_start) * 1000.0,
     )

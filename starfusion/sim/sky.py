@@ -538,6 +538,30 @@ def sky_background_e_per_px_s(scene: SkyScene, camera: CameraModel, sensor: Sens
     return float(sensor.zero_point_e_per_s * 10.0 ** (-0.4 * scene.sky_mag_per_arcsec2) * pixel_arcsec2)
 
 
+def _truth_fields(scene: SkyScene, camera: CameraModel, catalog: StarCatalog, geo: "_Geometry", mag: np.ndarray) -> dict:
+    """Star and frame truth shared by every rendering style (RenderedFrame, PlanetariumFrame)."""
+    st, z = geo.stars, geo.zenith_icrs
+    w, h = camera.width_px, camera.height_px
+    return dict(
+        x_px=st.x_px,
+        y_px=st.y_px,
+        mag_g=mag,
+        source_id=catalog.source_id[st.catalog_index],
+        ra_deg=st.ra_deg,
+        dec_deg=st.dec_deg,
+        alt_deg=np.degrees(st.alt_rad),
+        az_deg=np.degrees(st.az_rad),
+        in_image=(st.x_px >= -0.5) & (st.x_px < w - 0.5) & (st.y_px >= -0.5) & (st.y_px < h - 0.5),
+        up_cam=scene.up_cam,
+        zenith_icrs=z,
+        zenith_ra_deg=float(np.degrees(np.arctan2(z[1], z[0])) % 360.0),
+        zenith_dec_deg=float(np.degrees(np.arcsin(np.clip(z[2], -1.0, 1.0)))),
+        icrs_R_cam=geo.icrs_R_cam,
+        scene=scene,
+        camera=camera,
+    )
+
+
 def _check_inputs(scene, camera, sensor, catalog=None, mag_limit_g=None) -> None:
     if catalog is not None and not isinstance(catalog, StarCatalog):
         raise InputError(f"catalog is {type(catalog).__name__}: pass a starfusion.catalog.StarCatalog or None")
@@ -593,7 +617,8 @@ def render_frame(
     star_index, star_e = render_stamps(st.x_sub_px[drawn], st.y_sub_px[drawn], flux_e[drawn], sensor.psf_sigma_px, w, h)
     image = expose(sensor, w, h, scene.exposure_s, background_e, star_index, star_e, rng)
 
-    in_image = (st.x_px >= -0.5) & (st.x_px < w - 0.5) & (st.y_px >= -0.5) & (st.y_px < h - 0.5)
+    truth = _truth_fields(scene, camera, catalog, geo, mag)
+    in_image = truth["in_image"]
     saturated = np.zeros(len(mag), dtype=bool)
     if len(star_index):
         near = np.flatnonzero(in_image)
@@ -601,28 +626,12 @@ def render_frame(
         pos = np.clip(np.searchsorted(star_index, flat), 0, len(star_index) - 1)
         peak = np.where(star_index[pos] == flat, star_e[pos], 0.0)
         saturated[near] = peak + background_e >= sensor.full_well_e
-    z = geo.zenith_icrs
     return RenderedFrame(
         image=image,
-        x_px=st.x_px,
-        y_px=st.y_px,
-        mag_g=mag,
         flux_e=flux_e,
-        source_id=catalog.source_id[st.catalog_index],
-        ra_deg=st.ra_deg,
-        dec_deg=st.dec_deg,
-        alt_deg=np.degrees(st.alt_rad),
-        az_deg=np.degrees(st.az_rad),
-        in_image=in_image,
         saturated=saturated,
-        up_cam=scene.up_cam,
-        zenith_icrs=z,
-        zenith_ra_deg=float(np.degrees(np.arctan2(z[1], z[0])) % 360.0),
-        zenith_dec_deg=float(np.degrees(np.arcsin(np.clip(z[2], -1.0, 1.0)))),
-        icrs_R_cam=geo.icrs_R_cam,
+        **truth,
         background_e_per_px=float(background_e),
         n_substeps=int(st.x_sub_px.shape[1]),
-        scene=scene,
-        camera=camera,
         render_time_ms=(time.perf_counter() - t_start) * 1000.0,
     )
