@@ -326,7 +326,7 @@ def test_motion_smear_trails_with_mid_exposure_truth():
     omega = np.array([0.02, 0.0, 0.0])  # about +x_cam: the image moves along y, 0.02*0.5*900 = 9 px
     s = scene(angular_velocity_cam_rad_s=omega, pressure_hpa=0.0)
     f = render_frame(s, CAM, QUIET, np.random.default_rng(6), catalog=one_star_catalog(ra, dec + 0.5, 2.5))
-    assert f.n_substeps >= 15  # 9 px at most half a PSF sigma (0.6 px) per sub-step
+    assert f.n_substeps >= 8  # 9 px at one PSF sigma (1.2 px) per sub-step
     still = render_frame(scene(pressure_hpa=0.0), CAM, QUIET, np.random.default_rng(6), catalog=one_star_catalog(ra, dec + 0.5, 2.5))
     assert math.hypot(f.x_px[0] - still.x_px[0], f.y_px[0] - still.y_px[0]) < 1e-9
     bg_adu = 4 * (QUIET.bias_counts + f.background_e_per_px / QUIET.gain_e_per_count)

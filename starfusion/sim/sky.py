@@ -457,8 +457,9 @@ def _geometry(
         keep &= ok_end.all(axis=0)
         path_px = np.hypot(x_end[0] - x_mid, y_end[0] - y_mid) + np.hypot(x_end[1] - x_mid, y_end[1] - y_mid)
         path_max = float(np.max(np.where(keep, path_px, 0.0), initial=0.0))
-        # sub-steps at most half a PSF sigma apart: the summed trail is then smooth to < 1 %
-        step_px = min(_MAX_SUBSTEP_PX * 2.4, 0.5 * psf_sigma_px) if psf_sigma_px else _MAX_SUBSTEP_PX
+        # Gaussians one sigma apart sum to a trail whose ripple is exp(-2 pi^2) ~ 3e-9
+        # of its level (Poisson summation), so one PSF sigma per sub-step is exact enough
+        step_px = psf_sigma_px if psf_sigma_px else _MAX_SUBSTEP_PX
         n_sub = int(min(_MAX_SUBSTEPS, max(1, math.ceil(path_max / step_px))))
     else:
         n_sub = 1
