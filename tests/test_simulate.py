@@ -61,8 +61,8 @@ def test_frames_fix_to_the_true_position(flight):
         dn = np.radians(fix.latitude_deg - lat) * m_n
         de = np.radians((fix.longitude_deg - lon + 180) % 360 - 180) * m_e * np.cos(np.radians(lat))
         errors.append(np.hypot(dn, de))
-    # truth sampled up to 50 ms from mid-exposure: a drone at 12 m/s moves < 1 m
-    assert np.median(errors) < 30.0 and np.max(errors) < 60.0, errors
+    # every frame within 1" (31 m) of the truth; truth is sampled at the mid-exposure instant
+    assert np.median(errors) < 15.0 and np.max(errors) < 31.0, errors
 
 
 def test_cli_simulate_and_log_info(tmp_path, capsys):
