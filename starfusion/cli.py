@@ -375,6 +375,96 @@ def _report_simulation(s) -> int:
     return 0
 
 
+def _add_fix_log(sub) -> None:
+    p = sub.add_parser(
+        "fix-log",
+        help="zenith fix of every frame of a flight log, written to an MCAP (the single-frame baseline)",
+        description="Fix every star-camera frame of FLIGHT.mcap with the vertical from the accelerometer alone "
+        "(or, for simulated logs, the truth) and write /starfusion/zenith_fix to OUT.mcap. Exit status 1 if "
+        "no frame could be fixed.",
+    )
+    p.add_argument("log", help="MCAP flight log with /imu, /star_camera/image, camera_info and /tf_static")
+    p.add_argument("-o", "--output", required=True, help="MCAP file for the fixes")
+    p.add_argument("--vertical", choices=("accelerometer", "truth"), default="accelerometer")
+    p.add_argument("--sigma-up-arcsec", type=float, default=None,
+                   help="1-sigma of the vertical (default 206\" = 1 mg for the accelerometer, 0 for truth)")
+    p.add_argument("--json", action="store_true", help="one JSON line per frame on stdout")
+    p.set_defaults(func=_cmd_fix_log)
+
+
+def _cmd_fix_log(args) -> int:
+    from starfusion.flightlog import read_flight_log
+    from starfusion.flightlog.writer import FlightLogWriter
+    from starfusion.logfix import UNKNOWN_ALTITUDE_VARIANCE_M2, fix_flight_log
+
+    log = read_flight_log(args.log)
+    result = fix_flight_log(log, vertical=args.vertical, sigma_up_arcsec=args.sigma_up_arcsec)
+    with FlightLogWriter(args.output, metadata={"source_log": str(args.log), "vertical": result.vertical,
+                                                "sigma_up_arcsec": result.sigma_up_arcsec}) as out:
+        for f in result.fixes:
+            if args.json:
+                print(json.dumps(f.to_dict()), flush=True)
+            if f.ok:
+                c = f.covariance_ne_m2
+                cov_enu = [[c[1, 1], c[1, 0], 0.0], [c[0, 1], c[0, 0], 0.0], [0.0, 0.0, UNKNOWN_ALTITUDE_VARIANCE_M2]]
+                out.write_fix(f.t_utc_ns, f.latitude_deg, f.longitude_deg, float("nan"), cov_enu)
+    refused = [f for f in result.fixes if not f.ok]
+    print(f"{result.solved} of {len(result.fixes)} frames fixed (vertical: {result.vertical}, "
+          f"{result.sigma_up_arcsec:g}\" 1-sigma); wrote {args.output}", file=sys.stderr if args.json else sys.stdout)
+    for f in refused[:10]:
+        print(f"refused frame at {f.t_utc_ns}: {f.reason}", file=sys.stderr)
+    return 0 if result.solved else 1
+
+
+def _add_evaluate(sub) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="compare starfusion's fixes / trajectory in OUT.mcap with the GNSS truth of a flight log",
+        description="Associates each estimate with the GNSS truth (interpolated, within --max-diff-s of a truth "
+        "sample) and prints horizontal and vertical error statistics and the mean NEES.",
+    )
+    p.add_argument("output_log", help="MCAP with /starfusion/zenith_fix and/or /starfusion/trajectory")
+    p.add_argument("--truth", required=True, help="flight log with /gps/fix")
+    p.add_argument("--max-diff-s", type=float, default=0.2, help="largest time to the nearest truth sample")
+    p.add_argument("--plot-dir", default=None, help="write error-versus-time and track PNGs here")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=_cmd_evaluate)
+
+
+def _cmd_evaluate(args) -> int:
+    from starfusion.errors import InputError
+    from starfusion.evaluate import evaluate_track, plot_evaluation
+    from starfusion.flightlog import read_flight_log
+
+    est_log = read_flight_log(args.output_log)
+    truth = read_flight_log(args.truth).gnss
+    streams = {}
+    if len(est_log.zenith_fixes):
+        streams["zenith_fixes"] = est_log.zenith_fixes
+    for name, stream in est_log.trajectories.items():
+        if len(stream):
+            streams[f"trajectory_{name}"] = stream
+    if not streams:
+        raise InputError(f"{args.output_log} has no /starfusion/zenith_fix or /starfusion/trajectory messages")
+    summary = {}
+    for name, stream in streams.items():
+        ev = evaluate_track(stream, truth, max_diff_s=args.max_diff_s)
+        summary[name] = ev.to_dict()
+        if args.plot_dir:
+            summary[name]["plots"] = [str(p) for p in plot_evaluation(ev, stream, truth, args.plot_dir, name)]
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        for name, d in summary.items():
+            h = d["horizontal_m"]
+            line = f"{name}: {d['matched']} matched ({d['unmatched']} unmatched)"
+            if d["matched"]:
+                line += (f"; horizontal RMS {h['rms_m']:.1f} m, median {h['median_m']:.1f} m, 95th {h['p95_m']:.1f} m, "
+                         f"max {h['max_m']:.1f} m; mean NEES {d['mean_horizontal_nees'] or float('nan'):.2f} (2 ideal)")
+            print(line)
+    return 0
+
+
 def _add_log_info(sub) -> None:
     p = sub.add_parser("log-info", help="summarise a flight log (topics, rates, issues found while reading)",
                        description="Exit status 1 when the reader lost or dropped data (see docs/flight_log.md).")
@@ -410,7 +500,8 @@ def _cmd_demo(args) -> int:
 
 
 COMMANDS: tuple[Callable, ...] = (
-    _add_zenith, _add_fix, _add_calibrate, _add_solver_db, _add_simulate, _add_log_info, _add_demo,
+    _add_zenith, _add_fix, _add_calibrate, _add_solver_db, _add_simulate, _add_fix_log, _add_evaluate,
+    _add_log_info, _add_demo,
 )
 
 

@@ -79,8 +79,9 @@ class FixOptions:
     worse final fit is refused (a wrong focal length or a bad match shows
     here). max_focal_change: the fit may refine the given focal length
     (aberration, refraction, temperature) but a larger relative change means
-    the camera model is wrong and the frame is refused. max_zenith_sigma_arcsec: refuse fixes whose zenith direction is
-    worse than this (1-sigma, per axis). time_sigma_s: clock uncertainty of
+    the camera model is wrong and the frame is refused. max_zenith_sigma_arcsec: refuse frames whose plate solution gives
+    the zenith direction worse than this (1-sigma, per axis; the vertical's
+    own sigma is not part of this check). time_sigma_s: clock uncertainty of
     the mid-exposure stamp.
     """
 
@@ -299,15 +300,19 @@ def fix_from_plate(
     zen_cirs = cirs_R_cam @ up
     # covariance of the zenith direction: attitude (camera frame, right-multiplied) and the vertical
     ux = np.array([[0.0, -up[2], up[1]], [up[2], 0.0, -up[0]], [-up[1], up[0], 0.0]])
-    p_att = fit.cov[:3, :3]
-    cov_cam = ux @ p_att @ ux.T + (sigma_up_arcsec * ARCSEC_TO_RAD) ** 2 * (np.eye(3) - np.outer(up, up))
     basis = _ne_basis(zen_cirs)
-    cov_ne_arcsec2 = basis.T @ (cirs_R_cam @ cov_cam @ cirs_R_cam.T) @ basis * RAD_TO_ARCSEC**2
-    zenith_sigma = float(np.sqrt(np.max(np.linalg.eigvalsh(cov_ne_arcsec2))))
-    if zenith_sigma > options.max_zenith_sigma_arcsec:
+    to_ne = (cirs_R_cam.T @ basis).T * RAD_TO_ARCSEC  # camera-frame small angles -> N/E arcsec
+    cov_plate_ne = to_ne @ (ux @ fit.cov[:3, :3] @ ux.T) @ to_ne.T
+    plate_sigma = float(np.sqrt(np.max(np.linalg.eigvalsh(cov_plate_ne))))
+    # the check is on the stars' part alone: the vertical's sigma is the caller's to state
+    if plate_sigma > options.max_zenith_sigma_arcsec:
         return _refused(
-            f"zenith direction 1-sigma {zenith_sigma:.1f}\" exceeds {options.max_zenith_sigma_arcsec}\"", t_utc_ns, t0, **common
+            f"plate solution gives the zenith only to {plate_sigma:.1f}\" (1-sigma), worse than "
+            f"{options.max_zenith_sigma_arcsec}\"", t_utc_ns, t0, **common
         )
+    cov_up = (sigma_up_arcsec * ARCSEC_TO_RAD) ** 2 * (np.eye(3) - np.outer(up, up))
+    cov_ne_arcsec2 = cov_plate_ne + to_ne @ cov_up @ to_ne.T
+    zenith_sigma = float(np.sqrt(np.max(np.linalg.eigvalsh(cov_ne_arcsec2))))
     rz, dz = _radec(zen_cirs)
     rc, dc = erfa.aticq(rz, dz, astrom)  # astrometric ICRS of the point seen at the zenith
     pos = site_from_icrs_zenith(
