@@ -20,7 +20,8 @@ from typing import TextIO
 import numpy as np
 
 from starfusion.errors import EarthOrientationWarning
-from starfusion.reduction import icrs_zenith_from_site, radii_of_curvature_m, site_from_icrs_zenith
+from starfusion.earth import north_east_error_m
+from starfusion.reduction import icrs_zenith_from_site, site_from_icrs_zenith
 from starfusion.timeutil import parse_utc_ns
 
 
@@ -42,12 +43,6 @@ CASES = (
 
 SIGMA_ARCSEC = 1.0  # a good plate solution
 TIME_SIGMA_S = 0.001
-
-
-def _error_ne_m(lat_true, lon_true, lat, lon):
-    m_n, m_e = radii_of_curvature_m(lat_true)
-    dlon = (lon - lon_true + 180.0) % 360.0 - 180.0
-    return np.radians(lat - lat_true) * m_n, np.radians(dlon) * m_e * np.cos(np.radians(lat_true))
 
 
 @dataclass(frozen=True)
@@ -103,11 +98,11 @@ def run_frames(out: TextIO, out_dir: Path, seed: int = 1) -> list[dict]:
                 out.write(f"{case.name:26s} refused: {fix.reason}\n")
                 records.append({"frame": name, "status": fix.status})
                 continue
-            en, ee = _error_ne_m(case.latitude_deg, case.longitude_deg, fix.latitude_deg, fix.longitude_deg)
+            en, ee = north_east_error_m(case.latitude_deg, case.longitude_deg, fix.latitude_deg, fix.longitude_deg)
             z = fix.plate.icrs_R_cam @ up  # the paper: the solver's J2000 zenith, USNO sidereal time
             ra, dec = float(np.degrees(np.arctan2(z[1], z[0])) % 360.0), float(np.degrees(np.arcsin(z[2])))
             paper = site_from_icrs_zenith(ra, dec, t_ns, method="usno")
-            pn, pe = _error_ne_m(case.latitude_deg, case.longitude_deg, paper.latitude_deg, paper.longitude_deg)
+            pn, pe = north_east_error_m(case.latitude_deg, case.longitude_deg, paper.latitude_deg, paper.longitude_deg)
             out.write(
                 f"{case.name:26s} {fix.stars_matched:4d}/{fix.stars_detected:<4d} | {np.hypot(en, ee):6.1f} m "
                 f"{fix.sigma_north_m:5.1f}/{fix.sigma_east_m:<5.1f} m {fix.solve_time_ms:5.0f} ms | "
@@ -144,7 +139,7 @@ def run_sample_flight(out: TextIO, out_dir: Path, every: int = 10) -> list[float
         lat, lon, _, up_cam = truth_at(log, frame.t_ns)
         fix = zenith_fix(frame.image, frame.t_ns, camera, up_cam=up_cam)
         if fix.ok:
-            en, ee = _error_ne_m(lat, lon, fix.latitude_deg, fix.longitude_deg)
+            en, ee = north_east_error_m(lat, lon, fix.latitude_deg, fix.longitude_deg)
             errors.append(float(np.hypot(en, ee)))
         else:
             refused.append(f"frame {frame.index}: {fix.reason}")
@@ -171,8 +166,8 @@ def run_demo(out: TextIO, out_dir: Path = Path("out/demo")) -> None:
             z = icrs_zenith_from_site(case.latitude_deg, case.longitude_deg, t_ns)
             rig = site_from_icrs_zenith(z.ra_deg, z.dec_deg, t_ns, sigma_arcsec=SIGMA_ARCSEC, time_sigma_s=TIME_SIGMA_S)
         usno = site_from_icrs_zenith(z.ra_deg, z.dec_deg, t_ns, method="usno")
-        rn, re = _error_ne_m(case.latitude_deg, case.longitude_deg, rig.latitude_deg, rig.longitude_deg)
-        un, ue = _error_ne_m(case.latitude_deg, case.longitude_deg, usno.latitude_deg, usno.longitude_deg)
+        rn, re = north_east_error_m(case.latitude_deg, case.longitude_deg, rig.latitude_deg, rig.longitude_deg)
+        un, ue = north_east_error_m(case.latitude_deg, case.longitude_deg, usno.latitude_deg, usno.longitude_deg)
         flag = " *" if caught else ""
         out.write(
             f"{case.name:28s} {case.time_utc:20s} {float(z.ra_deg):10.5f} {float(z.dec_deg):+9.5f} | "

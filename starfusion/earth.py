@@ -88,6 +88,15 @@ def prime_vertical_radius_m(latitude_deg) -> np.ndarray:
     return WGS84_A_M / np.sqrt(1.0 - WGS84_E2 * s2)
 
 
+def north_east_error_m(latitude_true_deg, longitude_true_deg, latitude_deg, longitude_deg) -> tuple[np.ndarray, np.ndarray]:
+    """Small position differences (estimate - truth) as north and east metres at the true latitude."""
+    lat0 = np.asarray(latitude_true_deg, dtype=np.float64)
+    dlon = (np.asarray(longitude_deg) - longitude_true_deg + 180.0) % 360.0 - 180.0
+    north = np.radians(np.asarray(latitude_deg) - lat0) * meridian_radius_m(lat0)
+    east = np.radians(dlon) * prime_vertical_radius_m(lat0) * np.cos(np.radians(lat0))
+    return north, east
+
+
 def ecef_from_geodetic(latitude_deg, longitude_deg, height_m=0.0) -> np.ndarray:
     """Geodetic WGS84 latitude, longitude (deg) and ellipsoidal height (m) -> ECEF (..., 3) m."""
     lat = np.radians(_check_latitude(latitude_deg))

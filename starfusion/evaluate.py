@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from starfusion.earth import meridian_radius_m, prime_vertical_radius_m
+from starfusion.earth import north_east_error_m
 from starfusion.errors import InputError
 
 
@@ -92,9 +92,7 @@ def evaluate_track(estimate, truth, *, max_diff_s: float = 0.2) -> Evaluation:
     lon_t = np.interp(t_est, t_true, _unwrap_deg(truth.longitude_deg))
     alt_t = np.interp(t_est, t_true, truth.altitude_m)
     lat, lon, alt = estimate.latitude_deg, estimate.longitude_deg, estimate.altitude_m
-    north = np.radians(lat - lat_t) * meridian_radius_m(lat_t)
-    dlon = (lon - lon_t + 180.0) % 360.0 - 180.0
-    east = np.radians(dlon) * prime_vertical_radius_m(lat_t) * np.cos(np.radians(lat_t))
+    north, east = north_east_error_m(lat_t, lon_t, lat, lon)
     up = alt - alt_t
     # NavSatFix covariance is East-North-Up
     c = estimate.covariance_m2

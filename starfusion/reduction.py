@@ -24,15 +24,13 @@ import erfa
 import numpy as np
 
 from starfusion import iers
+from starfusion.earth import WGS84_A_M, WGS84_F, meridian_radius_m, prime_vertical_radius_m  # noqa: F401 (re-exported)
 from starfusion.errors import InputError
 from starfusion.timeutil import as_utc_ns_array, astropy_time_from_utc_ns
 from starfusion.usno import site_from_icrs_zenith_usno
 
 METHODS = ("rigorous", "usno")
 
-WGS84_A_M = 6378137.0
-WGS84_F = 1.0 / 298.257223563
-_E2 = WGS84_F * (2.0 - WGS84_F)
 # d(ERA)/d(UT1), rad/s: longitude error per second of time error.
 EARTH_ROTATION_RAD_S = 2.0 * np.pi * 1.00273781191135448 / 86400.0
 ARCSEC_TO_RAD = np.pi / (180.0 * 3600.0)
@@ -97,11 +95,7 @@ class ZenithPosition:
 
 def radii_of_curvature_m(latitude_deg, height_m=0.0) -> tuple[np.ndarray, np.ndarray]:
     """WGS84 meridian (north) and prime-vertical (east) radii of curvature plus height."""
-    s2 = np.sin(np.radians(latitude_deg)) ** 2
-    w = np.sqrt(1.0 - _E2 * s2)
-    meridian = WGS84_A_M * (1.0 - _E2) / w**3 + height_m
-    prime_vertical = WGS84_A_M / w + height_m
-    return meridian, prime_vertical
+    return meridian_radius_m(latitude_deg) + height_m, prime_vertical_radius_m(latitude_deg) + height_m
 
 
 def _check_site(latitude_deg, longitude_deg, height_m):

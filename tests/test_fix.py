@@ -17,7 +17,7 @@ from starfusion.camera import CameraModel
 from starfusion.cli import main
 from starfusion.errors import InputError
 from starfusion.fix import Atmosphere, FixOptions, zenith_fix
-from starfusion.reduction import radii_of_curvature_m
+from starfusion.earth import north_east_error_m
 from starfusion.sim import (
     PlanetariumStyle,
     SensorModel,
@@ -36,11 +36,7 @@ TOL_M = 25.0
 
 
 def _error_m(fix, latitude_deg, longitude_deg):
-    lat, lon = latitude_deg, longitude_deg
-    m_n, m_e = radii_of_curvature_m(lat)
-    dn = np.radians(fix.latitude_deg - lat) * m_n
-    de = np.radians((fix.longitude_deg - lon + 180) % 360 - 180) * m_e * np.cos(np.radians(lat))
-    return np.array([dn, de])
+    return np.array(north_east_error_m(latitude_deg, longitude_deg, fix.latitude_deg, fix.longitude_deg))
 
 
 @pytest.fixture(scope="module")

@@ -57,10 +57,7 @@ def test_frames_fix_to_the_true_position(flight):
         lat, lon, _, up_cam = truth_at(log, frame.t_ns)  # truth at 10 Hz, frames mid-exposure on 0.5 s
         fix = zenith_fix(frame.image, frame.t_ns, camera, up_cam=up_cam)
         assert fix.ok, fix.reason
-        m_n, m_e = earth.meridian_radius_m(lat), earth.prime_vertical_radius_m(lat)
-        dn = np.radians(fix.latitude_deg - lat) * m_n
-        de = np.radians((fix.longitude_deg - lon + 180) % 360 - 180) * m_e * np.cos(np.radians(lat))
-        errors.append(np.hypot(dn, de))
+        errors.append(np.hypot(*earth.north_east_error_m(lat, lon, fix.latitude_deg, fix.longitude_deg)))
     # every frame within 1" (31 m) of the truth; truth is sampled at the mid-exposure instant
     assert np.median(errors) < 15.0 and np.max(errors) < 31.0, errors
 

@@ -33,7 +33,8 @@ from starfusion.detect import detect_stars
 from starfusion.errors import DependencyMissingError, EarthOrientationWarning
 from starfusion.fix import ZenithFix, default_solver, zenith_fix
 from starfusion.imageio import read_image
-from starfusion.reduction import radii_of_curvature_m, site_from_icrs_zenith
+from starfusion.earth import north_east_error_m
+from starfusion.reduction import site_from_icrs_zenith
 from starfusion.sim import (
     PlanetariumStyle,
     SensorModel,
@@ -84,12 +85,6 @@ class Row:
         return txt
 
 
-def error_ne_m(lat_true, lon_true, lat, lon):
-    m_n, m_e = radii_of_curvature_m(lat_true)
-    dlon = (lon - lon_true + 180.0) % 360.0 - 180.0
-    return np.array([np.radians(lat - lat_true) * m_n, np.radians(dlon) * m_e * np.cos(np.radians(lat_true))])
-
-
 def fits_bytes(image: np.ndarray) -> bytes:
     """16-bit FITS, as astronomy camera software writes frames."""
     import io
@@ -126,7 +121,7 @@ def record(row: Row, frame: Frame, fix: ZenithFix | None, lat=None, lon=None, co
     if lat is None:
         row.refused.append(reason)
         return
-    e = error_ne_m(sc.latitude_deg, sc.longitude_deg, lat, lon)
+    e = np.array(north_east_error_m(sc.latitude_deg, sc.longitude_deg, lat, lon))
     if np.hypot(*e) > row.wrong_m:
         row.false_fixes += 1
         return
