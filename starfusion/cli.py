@@ -340,6 +340,12 @@ def _add_simulate(sub) -> None:
     p.add_argument("--deflection-arcsec", default="0,0", help="deflection of the vertical xi(north),eta(east)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--workers", type=int, default=2, help="frame-rendering processes")
+    p.add_argument("--baro-rate-hz", type=float, default=10.0, help="barometer (/baro) rate; 0 = no barometer")
+    p.add_argument("--baro-noise-pa", type=float, default=3.0, help="barometer white noise, 1-sigma per sample (Pa)")
+    p.add_argument("--baro-offset-sigma-m", type=float, default=30.0,
+                   help="1-sigma of the per-flight barometric height offset (weather/QNH), m")
+    p.add_argument("--baro-drift-m-per-h", type=float, default=5.0,
+                   help="random-walk drift of that offset, m per sqrt(hour)")
     p.set_defaults(func=_cmd_simulate)
 
 
@@ -364,6 +370,8 @@ def _cmd_simulate(args) -> int:
         exposure_s=args.exposure_s, binning=args.binning, frame_format=args.frame_format, cloud_gaps=tuple(gaps),
         clock_offset_s=args.clock_offset_s, frame_jitter_s=args.frame_jitter_s, deflection_xi_arcsec=xi,
         deflection_eta_arcsec=eta, seed=args.seed, workers=args.workers,
+        baro_rate_hz=args.baro_rate_hz, baro_noise_pa=args.baro_noise_pa,
+        baro_offset_sigma_m=args.baro_offset_sigma_m, baro_drift_m_per_h=args.baro_drift_m_per_h,
     )
     return _report_simulation(simulate_flight(cfg, args.output))
 
@@ -414,6 +422,69 @@ def _cmd_fix_log(args) -> int:
     for f in refused[:10]:
         print(f"refused frame at {f.t_utc_ns}: {f.reason}", file=sys.stderr)
     return 0 if result.solved else 1
+
+
+def _fusion_args(p) -> None:
+    p.add_argument("log", help="MCAP flight log with /imu, /star_camera/image, camera_info, /tf_static (and /baro)")
+    p.add_argument("-o", "--output", required=True, help="MCAP file for /starfusion/trajectory")
+    p.add_argument("--imu-grade", choices=("consumer_mems", "tactical", "navigation"), default="tactical",
+                   help="the IMU's datasheet class: sets the preintegration noise and bias priors")
+    p.add_argument("--coupling", choices=("tight", "loose"), default="tight",
+                   help="tight: plate attitudes and zenith fixes as factors; loose: zenith fixes only")
+    p.add_argument("--vehicle-accel-sigma", type=float, default=0.005,
+                   help="1-sigma (m/s^2) of vehicle acceleration the fix's correction does not model (more in turbulence)")
+    p.add_argument("--keyframe-interval-s", type=float, default=1.0, help="state spacing across frame gaps")
+    p.add_argument("--start-from-gnss", action="store_true",
+                   help="start from /gps/fix at the first frame (GNSS lost after that); default: unknown start")
+
+
+def _fusion_config(args, **kw):
+    from starfusion.fusion import FusionConfig
+
+    return FusionConfig(imu_grade=args.imu_grade, coupling=args.coupling,
+                        vehicle_accel_sigma_m_s2=args.vehicle_accel_sigma,
+                        keyframe_interval_s=args.keyframe_interval_s, **kw)
+
+
+def _run_fusion_cmd(args, *, smooth: bool, estimators: tuple[str, ...], **kw) -> int:
+    from starfusion.flightlog import read_flight_log
+    from starfusion.fusion.flightlog_fusion import fuse_flight_log, fusion_summary, write_fusion_output
+
+    cfg = _fusion_config(args, **kw)
+    log = read_flight_log(args.log)
+    progress = (lambda m: print(m, file=sys.stderr, flush=True)) if args.progress else None
+    result, fixes = fuse_flight_log(log, cfg, smooth=smooth, start_from_gnss=args.start_from_gnss, progress=progress)
+    written = write_fusion_output(args.output, result, source=args.log, config=cfg, estimators=estimators)
+    refused = [f for f in fixes if f is not None and not f.ok]
+    rows = ", ".join(f"{n} {name}" for name, n in written.items())
+    print(f"wrote {args.output}: {rows} states; {fusion_summary(result)}; {len(refused)} frames refused")
+    return 0
+
+
+def _add_smooth(sub) -> None:
+    p = sub.add_parser(
+        "smooth",
+        help="batch-smooth a recorded flight (stars + IMU + baro on a GTSAM graph), trajectory to MCAP",
+        description="Runs the incremental estimator over FLIGHT.mcap in time order, then re-optimises the whole "
+        "graph (Gauss-Newton, QR) and writes /starfusion/trajectory: the smoothed channel with marginal "
+        "covariances, and the online channel from the same run.",
+    )
+    _fusion_args(p)
+    p.add_argument("--progress", action="store_true", help="progress on stderr")
+    p.set_defaults(func=lambda a: _run_fusion_cmd(a, smooth=True, estimators=("online", "smoothed")))
+
+
+def _add_run(sub) -> None:
+    p = sub.add_parser(
+        "run",
+        help="online (iSAM2) estimate of a recorded flight, as if live; trajectory to MCAP",
+        description="Processes FLIGHT.mcap in time order with iSAM2 (or a fixed-lag smoother with --fixed-lag-s) "
+        "and writes the online estimate at each keyframe to /starfusion/trajectory (channel 'online').",
+    )
+    _fusion_args(p)
+    p.add_argument("--fixed-lag-s", type=float, default=0.0, help="> 0: fixed-lag smoother of that many seconds")
+    p.add_argument("--progress", action="store_true", help="progress on stderr")
+    p.set_defaults(func=lambda a: _run_fusion_cmd(a, smooth=False, estimators=("online",), fixed_lag_s=a.fixed_lag_s))
 
 
 def _add_evaluate(sub) -> None:
@@ -500,7 +571,7 @@ def _cmd_demo(args) -> int:
 
 
 COMMANDS: tuple[Callable, ...] = (
-    _add_zenith, _add_fix, _add_calibrate, _add_solver_db, _add_simulate, _add_fix_log, _add_evaluate,
+    _add_zenith, _add_fix, _add_calibrate, _add_solver_db, _add_simulate, _add_fix_log, _add_smooth, _add_run, _add_evaluate,
     _add_log_info, _add_demo,
 )
 

@@ -148,7 +148,35 @@ def run_sample_flight(out: TextIO, out_dir: Path, every: int = 10) -> list[float
     for r in refused:
         out.write(f"  refused {r}\n")
     out.write(f"  inspect it: starfusion log-info {path}  (or open it in Foxglove)\n\n")
+    run_sample_fusion(out, log, out_dir)
     return errors
+
+
+def run_sample_fusion(out: TextIO, log, out_dir: Path) -> None:
+    """Fuse the sample flight (stars + IMU + baro on the GTSAM graph) and compare with its GNSS truth."""
+    import warnings as _w
+
+    from starfusion.evaluate import evaluate_track
+    from starfusion.flightlog import read_flight_log
+    from starfusion.fusion import FusionConfig
+    from starfusion.fusion.flightlog_fusion import fuse_flight_log, fusion_summary, write_fusion_output
+
+    path = out_dir / "sample_flight_fused.mcap"
+    out.write("Part 2b: the same flight through the fusion (what `starfusion smooth` does), two starts:\n")
+    for label, from_gnss in (("unknown start", False), ("start from GNSS, then denied", True)):
+        with _w.catch_warnings():
+            _w.simplefilter("ignore")
+            result, _ = fuse_flight_log(log, FusionConfig(imu_grade="tactical"), start_from_gnss=from_gnss)
+        write_fusion_output(path, result, source=str(log.source))
+        fused = read_flight_log(path)
+        out.write(f"  {label}: {fusion_summary(result)}\n")
+        for name, stream in fused.trajectories.items():
+            ev = evaluate_track(stream, log.gnss)
+            out.write(f"    {name:9s} horizontal RMS {ev.horizontal.rms_m:7.0f} m, max {ev.horizontal.max_m:7.0f} m, "
+                      f"vertical RMS {ev.vertical.rms_m:5.1f} m, mean NEES {ev.mean_nees:.2f}\n")
+    out.write("  (one minute with a 1 mg accelerometer bias and a 0.1 deg camera mount: turns separate those\n"
+              "   slowly; tools/bench_fusion.py measures 30-minute and 2-hour flights)\n")
+    out.write(f"  written: {path}; compare yourself: starfusion evaluate {path} --truth {log.source}\n\n")
 
 
 def run_demo(out: TextIO, out_dir: Path = Path("out/demo")) -> None:

@@ -21,6 +21,7 @@ refused with a reason; it is never guessed.
 
 from __future__ import annotations
 
+import math
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -119,6 +120,11 @@ class ZenithFix:
     eop_source: str = ""
     solve_time_ms: float = float("nan")
     plate: PlateSolution | None = None
+    # Earth-fixed camera attitude (ITRS <- camera, through UT1, polar motion and
+    # diurnal aberration at the zenith) and its covariance as small rotations in
+    # the camera frame (rad^2): what the fusion's attitude factors use.
+    ecef_R_cam: np.ndarray | None = field(default=None, repr=False)
+    attitude_cov_cam_rad2: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def ok(self) -> bool:
@@ -319,6 +325,7 @@ def fix_from_plate(
         float(np.degrees(rc) % 360.0), float(np.degrees(dc)), int(t_utc_ns), cov_ne_arcsec2=cov_ne_arcsec2,
         time_sigma_s=options.time_sigma_s, height_m=height_m,
     )
+    ecef_R_cam = _ecef_attitude(cirs_R_cam, up, float(pos.latitude_deg), float(pos.longitude_deg), int(t_utc_ns))
     return ZenithFix(
         status="ok",
         reason="",
@@ -331,8 +338,33 @@ def fix_from_plate(
         zenith_sigma_arcsec=zenith_sigma,
         eop_source=str(pos.eop_source),
         solve_time_ms=(time.perf_counter() - t0) * 1e3,
+        ecef_R_cam=ecef_R_cam,
+        attitude_cov_cam_rad2=np.asarray(fit.cov[:3, :3], dtype=np.float64),
         **common,
     )
+
+
+def _ecef_attitude(cirs_R_cam: np.ndarray, up_cam: np.ndarray, lat_deg: float, lon_deg: float, t_utc_ns: int) -> np.ndarray:
+    """ITRS <- camera: CIRS -> ITRS rotation, then the small turn that puts ``up_cam`` on the rigorous zenith.
+
+    The second step carries what a pure rotation of CIRS misses at the site
+    (diurnal aberration, < 0.32"), so the zenith of this attitude equals the fix.
+    """
+    from starfusion.reduction import itrs_R_cirs
+
+    R = itrs_R_cirs(t_utc_ns) @ cirs_R_cam
+    z_naive = R @ up_cam
+    la, lo = np.radians(lat_deg), np.radians(lon_deg)
+    z_fix = np.array([np.cos(la) * np.cos(lo), np.cos(la) * np.sin(lo), np.sin(la)])
+    axis = np.cross(z_naive, z_fix)
+    s = float(np.linalg.norm(axis))
+    if s < 1e-15:
+        return R
+    angle = math.atan2(s, float(z_naive @ z_fix))
+    k = axis / s
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    turn = np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
+    return turn @ R
 
 
 def zenith_fix(

@@ -307,3 +307,15 @@ def site_from_icrs_zenith(
         eop_source=np.asarray(source),
         covariance_ne_m2=cov,
     )
+
+
+def itrs_R_cirs(t_utc_ns: int) -> np.ndarray:
+    """(3, 3) rotation CIRS -> ITRS at one instant: Earth rotation angle (UT1) and polar motion.
+
+    Geocentric apparent (CIRS) directions become Earth-fixed ones; what is left
+    for a topocentric observer is diurnal aberration (< 0.32"), which
+    ``site_from_icrs_zenith`` applies at the zenith.
+    """
+    ep = _epoch_terms(np.atleast_1d(np.asarray(t_utc_ns, dtype=np.int64)))
+    rpom = erfa.pom00(ep.eo.xp_rad[0], ep.eo.yp_rad[0], ep.sp[0])
+    return erfa.c2tcio(np.eye(3), ep.era_rad[0], rpom)

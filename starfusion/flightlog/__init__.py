@@ -13,6 +13,7 @@ from starfusion.flightlog.summary import summarize
 from starfusion.flightlog.types import (
     DEFAULT_TOPICS,
     LOSS_KINDS,
+    BaroStream,
     CameraFrame,
     CameraInfo,
     FlightLog,
@@ -30,6 +31,7 @@ from starfusion.flightlog.writer import FlightLogWriter
 __all__ = [
     "DEFAULT_TOPICS",
     "LOSS_KINDS",
+    "BaroStream",
     "CameraFrame",
     "CameraInfo",
     "FlightLog",

@@ -174,6 +174,26 @@ def imu_unit_checks(topic: str, index: np.ndarray, accel_m_s2: np.ndarray, gyro_
     return issues
 
 
+# Static pressure in Pa: ~101,000 at sea level, ~22,600 at 11 km, 2,000 at ~26 km;
+# the same pressures in hPa are at most ~1,100.
+BARO_MIN_PLAUSIBLE_PA = 2000.0
+
+
+def baro_unit_checks(topic: str, pressure_pa: np.ndarray) -> list[LogIssue]:
+    """A median pressure below 2000 Pa suggests hPa/mbar or kPa (flagged, never rescaled)."""
+    if len(pressure_pa) == 0:
+        return []
+    p = float(np.median(pressure_pa))
+    if p >= BARO_MIN_PLAUSIBLE_PA:
+        return []
+    unit = "hPa (mbar)" if p >= 100.0 else "kPa" if p >= 10.0 else "bar or another unit"
+    return [
+        LogIssue(topic, None, IssueKind.UNITS_SUSPECT,
+                 f"median pressure is {p:.4g}, which suggests {unit}; air pressure below ~26 km is above "
+                 f"{BARO_MIN_PLAUSIBLE_PA:.0f} Pa. Values are kept as written (not rescaled); /baro must carry Pa")
+    ]
+
+
 def gap_checks(topic: str, index: np.ndarray, t_ns: np.ndarray, factor: float = 5.0, min_gap_s: float = 0.1) -> list[LogIssue]:
     """Intervals longer than ``factor`` x the median interval (and ``min_gap_s``)."""
     if len(t_ns) < 3:

@@ -32,6 +32,7 @@ from starfusion.flightlog import ros2_schemas as msgs
 from starfusion.flightlog.mcap_scan import ChunkError, Location, McapScanner, read_message, decode_chunk, read_record_at
 from starfusion.flightlog.types import (
     DEFAULT_TOPICS,
+    BaroStream,
     CameraFrame,
     CameraInfo,
     FlightLog,
@@ -57,6 +58,7 @@ _ACCEPTED = {
     "exposure": {msgs.EXPOSURE},
     "tf_static": {msgs.TF_MESSAGE},
     "gnss": {msgs.NAV_SAT_FIX},
+    "baro": {msgs.FLUID_PRESSURE},
     "truth": {msgs.NAV_STATE},
     "zenith_fix": {msgs.NAV_SAT_FIX},
     "trajectory": {msgs.NAV_SAT_FIX},
@@ -391,6 +393,14 @@ class _Collector:
     def _add_trajectory(self, ch, m, msg, loc, i, schema) -> None:
         self._navsat("trajectory:" + ch.metadata.get("estimator", "unknown"), m, msg, i)
 
+    def _add_baro(self, ch, m, msg, loc, i, schema) -> None:
+        r = self.rows["baro"]
+        r["i"].append(i)
+        r["stamp"].append(_stamp_ns(m.header))
+        r["log"].append(msg.log_time)
+        r["v"].append((float(m.fluid_pressure), float(m.variance)))
+        r["frame_id"].append(m.header.frame_id)
+
     def _add_truth(self, ch, m, msg, loc, i, schema) -> None:
         r = self.rows["truth"]
         r["i"].append(i)
@@ -430,6 +440,7 @@ def read_flight_log(source: str | os.PathLike | IO[bytes], *, topics: FlightLogT
     frame_refs = _frames(col, topics, camera_info, issues)
     transforms = _transforms(col, topics.tf_static, issues)
     gnss = _navsat_stream(col, "gnss", topics.gnss, "geodetic", issues)
+    baro = _baro(col, topics.baro, issues)
     zenith = _navsat_stream(col, "zenith_fix", topics.zenith_fix, "astronomical", issues)
     trajectories = {
         key.split(":", 1)[1]: _navsat_stream(col, key, topics.trajectory, "geodetic", issues)
@@ -456,6 +467,7 @@ def read_flight_log(source: str | os.PathLike | IO[bytes], *, topics: FlightLogT
         frame_exposures_s=np.array([r.exposure_s for r in frame_refs], dtype=np.float64),
         static_transforms=tuple(transforms),
         gnss=gnss,
+        baro=baro,
         truth=truth,
         zenith_fixes=zenith,
         trajectories=trajectories,
@@ -597,6 +609,25 @@ def _navsat_stream(col: _Collector, key: str, topic: str, kind: str, issues: lis
     status = a["status"][kept].astype(np.int8)
     return GnssStream(t, v[kept, 0], v[kept, 1], v[kept, 2], cov[kept].reshape(-1, 3, 3), status,
                       a["cov_type"][kept].astype(np.uint8), _frame_id(col, key, default_frame), kind)
+
+
+def _baro(col: _Collector, topic: str, issues: list[LogIssue]) -> BaroStream:
+    """/baro is optional (older logs have none): an absent topic is an empty stream, no issue."""
+    a = _arrays(col, "baro")
+    if not len(a["stamp"]):
+        return BaroStream.empty()
+    v = a["v"].reshape(-1, 2)
+    with np.errstate(invalid="ignore"):
+        out_of_range = (v[:, 0] <= 0) | (v[:, 1] < 0)
+    kept, t, found = checks.clean(
+        topic, a["stamp"], a["log"], [v],
+        [checks.Rejection(out_of_range, IssueKind.OUT_OF_RANGE, "have a non-positive pressure or a negative variance")],
+        message_index=a["i"],
+    )
+    issues += found
+    issues += checks.baro_unit_checks(topic, v[kept, 0])
+    issues += checks.gap_checks(topic, a["i"][kept], t, min_gap_s=1.0)
+    return BaroStream(t, v[kept, 0], v[kept, 1], _frame_id(col, "baro", "baro"))
 
 
 def _truth(col: _Collector, topic: str, raw_meta: dict[str, str], issues: list[LogIssue]) -> TruthStream:

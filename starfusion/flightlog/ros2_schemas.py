@@ -141,6 +141,12 @@ uint8 COVARIANCE_TYPE_KNOWN = 3
 
 uint8 position_covariance_type
 """,
+    "sensor_msgs/msg/FluidPressure": """\
+# Single pressure reading; for fluid (e.g. air) pressure.
+std_msgs/Header header # stamp = time of the reading; frame_id = the sensor's frame
+float64 fluid_pressure # absolute pressure reading in Pascals
+float64 variance # 0 is interpreted as variance unknown
+""",
     "starfusion_msgs/msg/NavState": """\
 # Simulator ground truth of the vehicle body state (starfusion docs/flight_log.md).
 # ECEF = ITRS with WGS84 axes; body = the IMU axes.
@@ -163,6 +169,7 @@ IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 NAV_SAT_FIX = "sensor_msgs/msg/NavSatFix"
+FLUID_PRESSURE = "sensor_msgs/msg/FluidPressure"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 NAV_STATE = "starfusion_msgs/msg/NavState"
 EXPOSURE = "starfusion_msgs/msg/Exposure"

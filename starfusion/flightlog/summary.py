@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from starfusion.flightlog.checks import BARO_MIN_PLAUSIBLE_PA
 from starfusion.flightlog.types import FlightLog, IssueKind
 from starfusion.timeutil import format_utc_ns
 
@@ -30,7 +31,7 @@ def summarize(log: FlightLog, max_issues: int = 40) -> str:
         lines.append(f"  {ti.topic:<28} {', '.join(ti.schema_names):<34} {ti.message_count:>9} "
                      f"{_rate(ti.message_count, ti.first_t_ns, ti.last_t_ns):>8} {span:>9}")
     lines.append(
-        f"  streams: imu {len(log.imu)}, frames {log.n_frames}, gnss {len(log.gnss)}, truth {len(log.truth)}, "
+        f"  streams: imu {len(log.imu)}, frames {log.n_frames}, gnss {len(log.gnss)}, baro {len(log.baro)}, truth {len(log.truth)}, "
         f"zenith fixes {len(log.zenith_fixes)}"
         + "".join(f", trajectory[{k}] {len(v)}" for k, v in log.trajectories.items())
     )
@@ -51,6 +52,17 @@ def summarize(log: FlightLog, max_issues: int = 40) -> str:
     if log.gnss.t_ns.size:
         bad = int(np.sum(log.gnss.status < 0))
         lines.append(f"  gnss: {len(log.gnss)} fixes" + (f", {bad} without a fix (status < 0)" if bad else ""))
+    if len(log.baro):
+        from starfusion.baro import height_m_from_pressure_pa
+
+        p = log.baro.pressure_pa
+        sigma = np.sqrt(np.median(log.baro.variance_pa2))
+        text = f"  baro: {len(log.baro)} samples, {p.min():.1f} .. {p.max():.1f} Pa"
+        if p.min() >= BARO_MIN_PLAUSIBLE_PA:  # below that the units are suspect (see the issues)
+            h = height_m_from_pressure_pa(np.array([p.max(), p.min()]))
+            text += f" (standard-atmosphere height {h[0]:.1f} .. {h[1]:.1f} m)"
+        text += f", sigma {sigma:.3g} Pa (median)" if sigma > 0 else ", variance unknown"
+        lines.append(text)
     if log.truth.metadata:
         lines.append(f"  truth metadata: {', '.join(sorted(log.truth.metadata))}")
     for name, values in log.metadata.items():

@@ -73,6 +73,7 @@ class FlightLogTopics:
     exposure: str = "/star_camera/exposure"
     tf_static: str = "/tf_static"
     gnss: str = "/gps/fix"
+    baro: str = "/baro"
     truth: str = "/truth/state"
     zenith_fix: str = "/starfusion/zenith_fix"
     trajectory: str = "/starfusion/trajectory"
@@ -390,6 +391,42 @@ class GnssStream:
 
 
 @dataclass(frozen=True, eq=False)
+class BaroStream:
+    """Static pressure from a barometric altimeter (/baro, sensor_msgs/msg/FluidPressure).
+
+    t_ns: (N,) int64 sensor time, ns since the POSIX epoch (UTC).
+    pressure_pa: (N,) static pressure in Pa (not hPa), positive. variance_pa2:
+    (N,) variance of each sample in Pa^2 (0 = unknown, as in FluidPressure).
+    ``starfusion.baro`` converts pressure to standard-atmosphere height.
+    """
+
+    t_ns: np.ndarray
+    pressure_pa: np.ndarray
+    variance_pa2: np.ndarray
+    frame_id: str = "baro"
+
+    def __post_init__(self) -> None:
+        t = _times("BaroStream.t_ns", self.t_ns)
+        n = len(t)
+        object.__setattr__(self, "t_ns", t)
+        object.__setattr__(self, "pressure_pa", _array("BaroStream.pressure_pa", self.pressure_pa, (), n))
+        object.__setattr__(self, "variance_pa2", _array("BaroStream.variance_pa2", self.variance_pa2, (), n))
+        if n and self.pressure_pa.min() <= 0:
+            i = int(np.argmax(self.pressure_pa <= 0))
+            raise InputError(f"BaroStream.pressure_pa: sample {i} is {self.pressure_pa[i]} Pa; pass positive pressures in Pa")
+        if n and self.variance_pa2.min() < 0:
+            i = int(np.argmax(self.variance_pa2 < 0))
+            raise InputError(f"BaroStream.variance_pa2: sample {i} is {self.variance_pa2[i]} Pa^2; pass a variance >= 0 (0 = unknown)")
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+    @classmethod
+    def empty(cls, frame_id: str = "baro") -> "BaroStream":
+        return cls(np.zeros(0, np.int64), np.zeros(0), np.zeros(0), frame_id)
+
+
+@dataclass(frozen=True, eq=False)
 class TruthStream:
     """Simulator ground truth (/truth/state, starfusion_msgs/msg/NavState).
 
@@ -484,7 +521,8 @@ class FlightLog:
     Frames are not held in memory: ``frame_times_ns`` and
     ``frame_exposures_s`` list them, ``frames()`` decodes them one at a time
     from the file (which must stay where it was, or open, if a file object was
-    read). Streams are always present, empty when their topic is absent.
+    read). Streams are always present, empty when their topic is absent
+    (``baro`` defaults to an empty stream: logs before /baro have none).
     ``metadata`` maps MCAP metadata record names to their key/value strings.
     ``issues`` lists every problem found while reading, including every
     dropped sample.
@@ -505,6 +543,7 @@ class FlightLog:
     issues: list[LogIssue]
     frame_encodings: tuple[str, ...] = ()
     frame_source: FrameSource | None = field(default=None, repr=False)
+    baro: BaroStream = field(default_factory=BaroStream.empty)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "frame_times_ns", _times("FlightLog.frame_times_ns", self.frame_times_ns))

@@ -34,6 +34,7 @@ from starfusion.flightlog.mcap_scan import METADATA_CRC_KEY, metadata_crc
 from starfusion.flightlog.types import (
     COVARIANCE_TYPE_KNOWN,
     DEFAULT_TOPICS,
+    BaroStream,
     CameraFrame,
     CameraInfo,
     FlightLog,
@@ -442,6 +443,22 @@ class FlightLogWriter:
             self.write_gnss(int(gnss.t_ns[i]), gnss.latitude_deg[i], gnss.longitude_deg[i], gnss.altitude_m[i], gnss.covariance_m2[i],
                             status=int(gnss.status[i]), covariance_type=int(gnss.covariance_type[i]), frame_id=gnss.frame_id)
 
+    def write_baro(self, t_ns: int, pressure_pa: float, variance_pa2: float, *, frame_id: str = "baro") -> None:
+        """One /baro sample (sensor_msgs/msg/FluidPressure): static pressure in Pa (not hPa) and its
+        variance in Pa^2 (0 = unknown)."""
+        t = _t("baro t_ns", t_ns)
+        p, var = float(pressure_pa), float(variance_pa2)
+        if not (math.isfinite(p) and p > 0):
+            raise InputError(f"pressure_pa={p}: pass a positive, finite pressure in Pa (e.g. 101325 at sea level)")
+        if not (math.isfinite(var) and var >= 0):
+            raise InputError(f"variance_pa2={var}: pass a finite variance >= 0 in Pa^2 (0 = unknown)")
+        self._write(self._channel(self.topics.baro, msgs.FLUID_PRESSURE), t,
+                    {"header": self._header(t, frame_id), "fluid_pressure": p, "variance": var})
+
+    def write_baro_stream(self, baro: BaroStream) -> None:
+        for t, p, var in zip(baro.t_ns, baro.pressure_pa, baro.variance_pa2):
+            self.write_baro(int(t), p, var, frame_id=baro.frame_id)
+
     def write_truth(self, t_ns: int, position_ecef_m, velocity_ecef_m_s, ecef_quat_wxyz_body, accel_bias_m_s2, gyro_bias_rad_s) -> None:
         """One simulator truth state on /truth/state (starfusion_msgs/msg/NavState)."""
         t = _t("truth t_ns", t_ns)
@@ -497,7 +514,8 @@ class FlightLogWriter:
                 self.write_metadata(name, values)
         if log.truth.metadata:
             self.write_truth_metadata(**log.truth.metadata)
-        starts = [s for s in (log.imu.t_ns[:1], log.frame_times_ns[:1], log.gnss.t_ns[:1], log.truth.t_ns[:1]) if len(s)]
+        starts = [s for s in (log.imu.t_ns[:1], log.frame_times_ns[:1], log.gnss.t_ns[:1], log.baro.t_ns[:1], log.truth.t_ns[:1])
+                  if len(s)]
         t0 = int(min(int(s[0]) for s in starts)) if starts else 0
         if log.camera_info is not None:
             self.write_camera_info(t0, log.camera_info)
@@ -524,6 +542,9 @@ class FlightLogWriter:
             events(truth.t_ns, 3, lambda i: self.write_truth(int(truth.t_ns[i]), truth.position_ecef_m[i], truth.velocity_ecef_m_s[i],
                                                              truth.ecef_quat_wxyz_body[i], truth.accel_bias_m_s2[i], truth.gyro_bias_rad_s[i])),
         ]
+        baro = log.baro
+        streams.append(events(baro.t_ns, 2, lambda i: self.write_baro(int(baro.t_ns[i]), baro.pressure_pa[i], baro.variance_pa2[i],
+                                                                      frame_id=baro.frame_id)))
         zf = log.zenith_fixes
         streams.append(events(zf.t_ns, 4, lambda i: self.write_fix(int(zf.t_ns[i]), zf.latitude_deg[i], zf.longitude_deg[i], zf.altitude_m[i],
                                                                    zf.covariance_m2[i])))

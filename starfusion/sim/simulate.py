@@ -2,7 +2,8 @@
 
 Joins the pieces: trajectory truth (``sim.flight``) -> IMU samples
 (``sim.imu``) -> star-camera frames rendered at the true camera attitude with
-motion smear (``sim.sky``) -> GNSS truth -> ``flightlog.FlightLogWriter``.
+motion smear (``sim.sky``) -> GNSS truth -> barometer (``starfusion.baro``,
+standard atmosphere with a drifting offset) -> ``flightlog.FlightLogWriter``.
 Messages are written in time order and the file is flushed every few frames,
 so an interrupted run leaves a readable log. Deterministic for a seed: every
 frame has its own random stream, so parallel rendering gives the same file.
@@ -38,6 +39,11 @@ class SimulationConfig:
     offset + jitter). deflection_*_arcsec: deflection of the vertical applied
     to gravity and to the sky seen (the plumb line defines the zenith).
     binning: 1 or 2 (2x2 binning of the star camera: a quarter of the pixels).
+    baro_rate_hz 0 writes no /baro topic. The barometer measures
+    ``starfusion.baro.pressure_pa_from_height_m(h + offset(t)) + noise``: h
+    the true geodetic height, offset(t) a weather/QNH offset in m drawn once
+    per flight from N(0, baro_offset_sigma_m) that drifts as a random walk of
+    baro_drift_m_per_h per sqrt(hour), noise white with baro_noise_pa 1-sigma.
     """
 
     profile: str = "fixed_wing"
@@ -60,6 +66,10 @@ class SimulationConfig:
     deflection_xi_arcsec: float = 0.0
     deflection_eta_arcsec: float = 0.0
     binning: int = 1
+    baro_rate_hz: float = 10.0
+    baro_noise_pa: float = 3.0
+    baro_offset_sigma_m: float = 30.0
+    baro_drift_m_per_h: float = 5.0
     frame_format: str = "raw"
     compression: str = "zstd"
     seed: int = 1
@@ -74,6 +84,12 @@ class SimulationConfig:
             raise InputError(f"frame_rate_hz={self.frame_rate_hz}: pass 0 (no frames) to 10 Hz")
         if self.frame_rate_hz and self.exposure_s >= 1.0 / self.frame_rate_hz:
             raise InputError(f"exposure {self.exposure_s} s does not fit a {self.frame_rate_hz} Hz frame rate")
+        if not (math.isfinite(self.baro_rate_hz) and 0 <= self.baro_rate_hz <= 1000):
+            raise InputError(f"baro_rate_hz={self.baro_rate_hz}: pass 0 (no barometer) to 1000 Hz")
+        for name in ("baro_noise_pa", "baro_offset_sigma_m", "baro_drift_m_per_h"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise InputError(f"{name}={v}: pass a finite number >= 0")
         if self.binning not in (1, 2):
             raise InputError(f"binning={self.binning}: pass 1 or 2")
         for start, dur in self.cloud_gaps:
@@ -93,6 +109,7 @@ class SimulationSummary:
     wall_time_s: float
     file_size_bytes: int
     body_R_cam: np.ndarray = field(repr=False)
+    baro_samples: int = 0
 
     @property
     def real_time_factor(self) -> float:
@@ -196,6 +213,22 @@ def _frame_scene(cfg: SimulationConfig, traj, mount, t_s: float, t_ns: int, clou
     return kwargs
 
 
+def _baro_samples(cfg: SimulationConfig, traj, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Barometer sample times (s from the start), pressures (Pa) and the true height offset (m) at each."""
+    from starfusion.baro import pressure_pa_from_height_m
+
+    if cfg.baro_rate_hz <= 0:
+        z = np.zeros(0)
+        return z, z, z
+    t = np.arange(0.0, cfg.duration_s + 1e-9, 1.0 / cfg.baro_rate_hz)
+    offset0 = cfg.baro_offset_sigma_m * rng.standard_normal()
+    steps = cfg.baro_drift_m_per_h * np.sqrt(np.diff(t) / 3600.0) * rng.standard_normal(len(t) - 1)
+    offset = offset0 + np.concatenate([[0.0], np.cumsum(steps)])
+    noise = cfg.baro_noise_pa * rng.standard_normal(len(t))
+    h = traj.sample(t).height_m
+    return t, pressure_pa_from_height_m(h + offset) + noise, offset
+
+
 def simulate_flight(config: SimulationConfig, path: str | os.PathLike, *, progress: Progress | None = stderr_progress) -> SimulationSummary:
     """Simulate ``config`` and write the flight log to ``path`` (docs/flight_log.md)."""
     from starfusion.flightlog.types import CameraInfo, StaticTransform
@@ -207,6 +240,9 @@ def simulate_flight(config: SimulationConfig, path: str | os.PathLike, *, progre
     cfg = config
     root = np.random.SeedSequence(cfg.seed)
     ss_imu, ss_mount, ss_stamp, ss_frames = root.spawn(4)
+    # spawned after the first four (spawn key (4,)): those, and so IMU, mount, stamps and
+    # frames, are bit-identical to flights simulated before the barometer existed
+    (ss_baro,) = root.spawn(1)
     gravity = earth.GravityModel(cfg.deflection_xi_arcsec, cfg.deflection_eta_arcsec)
     traj = make_trajectory(cfg.profile, cfg.duration_s, cfg.start_latitude_deg, cfg.start_longitude_deg,
                            cfg.start_heading_deg, cfg.seed, t0_utc_ns=cfg.start_utc_ns, start_height_m=cfg.start_height_m)
@@ -229,6 +265,7 @@ def simulate_flight(config: SimulationConfig, path: str | os.PathLike, *, progre
     t_truth = np.arange(0.0, cfg.duration_s + 1e-9, 1.0 / cfg.truth_rate_hz)
     truth = traj.sample(t_truth)
     bias_idx = np.clip(np.searchsorted(imu.t_s, t_truth), 0, len(imu.t_s) - 1)
+    t_baro, baro_pa, baro_offset_m = _baro_samples(cfg, traj, np.random.default_rng(ss_baro))
     t0 = int(cfg.start_utc_ns)
 
     def ns(t_s):
@@ -246,15 +283,17 @@ def simulate_flight(config: SimulationConfig, path: str | os.PathLike, *, progre
             accel_turn_on_bias_m_s2=imu.errors.accel_turn_on_bias_m_s2, gyro_turn_on_bias_rad_s=imu.errors.gyro_turn_on_bias_rad_s,
             accel_scale_factor=imu.errors.accel_scale_factor, gyro_scale_factor=imu.errors.gyro_scale_factor,
             camera=camera.to_dict(), frame_true_t_ns=[int(x) for x in ns(t_frames)],
+            **({"baro_offset_m_start": float(baro_offset_m[0]), "baro_offset_m_end": float(baro_offset_m[-1])} if len(t_baro) else {}),
         )
         log.write_camera_info(t0, CameraInfo.from_camera_model(camera))
         log.write_static_transforms(t0, [
             StaticTransform.from_rotation("body", "star_camera", mount.body_R_cam),
             StaticTransform.from_rotation("body", "imu", np.eye(3)),
         ])
-        cursor = {"imu": 0, "gnss": 0, "truth": 0}
+        cursor = {"imu": 0, "gnss": 0, "baro": 0, "truth": 0}
         imu_ns = imu.t_utc_ns
-        gnss_ns, truth_ns = ns(t_gnss), ns(t_truth)
+        gnss_ns, baro_ns, truth_ns = ns(t_gnss), ns(t_baro), ns(t_truth)
+        baro_var = float(cfg.baro_noise_pa) ** 2
         q_truth = quat_wxyz_from_matrix(truth.ecef_R_body)
 
         def write_until(t_end_ns: int) -> None:
@@ -269,6 +308,11 @@ def simulate_flight(config: SimulationConfig, path: str | os.PathLike, *, progre
                                np.diag([0.01, 0.01, 0.04]))
                 j += 1
             cursor["gnss"] = j
+            m = cursor["baro"]
+            while m < len(baro_ns) and baro_ns[m] <= t_end_ns:
+                log.write_baro(int(baro_ns[m]), baro_pa[m], baro_var)
+                m += 1
+            cursor["baro"] = m
             k = cursor["truth"]
             while k < len(truth_ns) and truth_ns[k] <= t_end_ns:
                 b = bias_idx[k]
@@ -313,5 +357,5 @@ def simulate_flight(config: SimulationConfig, path: str | os.PathLike, *, progre
     return SimulationSummary(
         path=str(path), duration_s=cfg.duration_s, frames=len(t_frames), imu_samples=len(imu.t_s),
         gnss_samples=len(t_gnss), wall_time_s=time.perf_counter() - t_wall, file_size_bytes=Path(path).stat().st_size,
-        body_R_cam=mount.body_R_cam,
+        body_R_cam=mount.body_R_cam, baro_samples=len(t_baro),
     )

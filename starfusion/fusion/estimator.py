@@ -1,0 +1,864 @@
+"""Star-inertial estimation on a GTSAM factor graph in the Earth-fixed frame (ITRS/ECEF).
+
+States at keyframes (every solved frame, and at ``keyframe_interval_s`` across
+gaps): pose ``X`` (ECEF <- body), velocity ``V`` (ECEF), IMU bias ``B`` and the
+gravitation ``G`` acting over the following IMU interval. Between keyframes a
+``CombinedImuFactorWithGravityVector`` (preintegration, bias random walk,
+Coriolis and centrifugal terms of the rotating Earth) with ``G`` tied to the
+WGS84 normal gravitation at the pose (``factors.gravity_link``), so gravity
+follows the position and its gradient is in the Jacobians.
+
+What each frame adds:
+- ``fix`` factor (position): the zenith among the stars, with the vertical
+  from the accelerometer over the exposure, corrected by the estimate's bias,
+  Coriolis and the turn's centripetal acceleration (gyro rate x velocity).
+  Its covariance includes the vehicle acceleration the correction does not
+  model (``vehicle_accel_sigma_m_s2``): that sigma, not the stars, sets how
+  much one fix says. Huber loss and a gate against wild fixes.
+- ``attitude`` factor (coupling "tight"): the plate's Earth-fixed camera
+  attitude through an estimated camera-mount misalignment ``M``.
+
+Why the fix cannot take its vertical from the estimate alone: in an
+Earth-fixed graph the estimate's vertical is a function of its own position,
+so such a "fix" returns that position (no information). Position comes from
+the accelerometer's gravity direction, and that only up to the vehicle's
+acceleration, which the IMU itself cannot tell apart from gravity.
+
+A barometric height factor (with an unknown offset) holds the vertical
+channel, which stars and IMU alone cannot.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import dataclass, field, replace
+from typing import Callable, Iterator, Sequence
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, G, M, V, X, Z
+
+from starfusion import earth
+from starfusion.errors import InputError
+from starfusion.fusion import factors
+
+NS = 1_000_000_000
+# The camera mount misalignment M(k) and the baro offset Z(k) are per-keyframe
+# random walks (a mount that flexes a little, weather that drifts), not single
+# global variables: a variable tied to every keyframe makes each iSAM2 update
+# O(n), a chain keeps it O(1).
+COUPLINGS = ("tight", "loose")
+
+
+class FusionWarning(UserWarning):
+    """Something in the data the estimator worked around (gap, bad sample, rejected fix)."""
+
+
+@dataclass(frozen=True)
+class FrameObservation:
+    """One solved frame: Earth-fixed camera attitude at the mid-exposure stamp.
+
+    ecef_R_cam: ITRS <- camera (``ZenithFix.ecef_R_cam``). attitude_cov_cam_rad2:
+    3x3 covariance of small rotations on the camera side (right-multiplied).
+    """
+
+    t_ns: int
+    ecef_R_cam: np.ndarray
+    attitude_cov_cam_rad2: np.ndarray
+    exposure_s: float = 0.5
+    stars_matched: int = 0
+
+
+@dataclass(frozen=True)
+class KnownState:
+    """Position and velocity known at the start (ECEF), e.g. the last GNSS solution before it was lost."""
+
+    position_ecef_m: np.ndarray
+    velocity_ecef_m_s: np.ndarray
+    position_sigma_m: float = 10.0
+    velocity_sigma_m_s: float = 0.5
+
+
+@dataclass(frozen=True)
+class ImuNoise:
+    """Continuous-time IMU noise for preintegration (SI), e.g. from a grade's datasheet."""
+
+    accel_noise_m_s2_rt_hz: float
+    gyro_noise_rad_s_rt_hz: float
+    accel_bias_rw_m_s2_rt_s: float
+    gyro_bias_rw_rad_s_rt_s: float
+    accel_turn_on_sigma_m_s2: float
+    gyro_turn_on_sigma_rad_s: float
+    # scale factor + axis misalignment (fraction): errors proportional to the
+    # manoeuvre that a constant bias cannot follow
+    accel_scale_error: float = 0.0
+    gyro_scale_error: float = 0.0
+
+    @classmethod
+    def from_grade(cls, grade: str) -> "ImuNoise":
+        from starfusion.sim.imu import imu_grade
+
+        g = imu_grade(grade)
+        tau = g.bias_correlation_time_s
+        # Gauss-Markov bias (sigma, tau) as a random walk of the same short-term growth: q = 2 sigma^2 / tau.
+        # Scale factor and axis misalignment act as extra bias in manoeuvres: folded in at 1 g.
+        sf_acc = 9.81 * (g.accel_scale_factor_ppm * 1e-6 + math.radians(g.axis_misalignment_deg))
+        return cls(
+            accel_noise_m_s2_rt_hz=g.accel_noise_m_s2_rt_hz,
+            gyro_noise_rad_s_rt_hz=max(g.gyro_noise_rad_s_rt_hz, 1e-7),
+            accel_bias_rw_m_s2_rt_s=math.sqrt(2.0 * g.accel_bias_instability_m_s2**2 / tau + (0.02 * sf_acc) ** 2 / 60.0),
+            gyro_bias_rw_rad_s_rt_s=math.sqrt(2.0 * g.gyro_bias_instability_rad_s**2 / tau) + 1e-7,
+            accel_turn_on_sigma_m_s2=math.hypot(g.accel_turn_on_bias_m_s2, sf_acc),
+            gyro_turn_on_sigma_rad_s=max(g.gyro_turn_on_bias_rad_s, 1e-6),
+            accel_scale_error=g.accel_scale_factor_ppm * 1e-6 + math.radians(g.axis_misalignment_deg),
+            gyro_scale_error=g.gyro_scale_factor_ppm * 1e-6 + math.radians(g.axis_misalignment_deg),
+        )
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """How the graph is built. Sigmas are 1-sigma."""
+
+    imu_grade: str = "tactical"
+    coupling: str = "tight"  # "tight": attitude + fix factors; "loose": fix factors only
+    use_fixes: bool = True
+    vehicle_accel_sigma_m_s2: float = 0.005  # smooth cruise; raise it for turbulence
+    keyframe_interval_s: float = 1.0
+    gravity_sigma_m_s2: float = 2e-4  # normal field vs the real one: anomalies, deflection ~5"
+    baro_sigma_m: float = 1.0
+    baro_offset_sigma_m: float = 100.0
+    baro_drift_m_rt_s: float = 0.1
+    mount_sigma_deg: float = 0.3
+    mount_rw_arcsec_rt_s: float = 0.05
+    initial_position_sigma_m: float = 30_000.0
+    initial_velocity_sigma_m_s: float = 100.0
+    huber_k: float = 2.0
+    fix_gate_sigma: float = 8.0
+    attitude_gate_arcsec: float = 120.0
+    attitude_floor_arcsec: float = 0.3
+    frame_time_sigma_s: float = 0.002
+    max_imu_gap_s: float = 0.05
+    no_baro_height_sigma_m: float = 300.0
+    # > 0: the online estimate from gtsam's IncrementalFixedLagSmoother over this
+    # many seconds (measured slower than full iSAM2 here, so 0 = full iSAM2)
+    fixed_lag_s: float = 0.0
+    smoothing_passes: int = 2
+
+    def __post_init__(self) -> None:
+        if self.coupling not in COUPLINGS:
+            raise InputError(f"coupling {self.coupling!r}: pass one of {', '.join(COUPLINGS)}")
+        for name in ("vehicle_accel_sigma_m_s2", "keyframe_interval_s", "gravity_sigma_m_s2", "baro_sigma_m",
+                     "initial_position_sigma_m", "initial_velocity_sigma_m_s", "huber_k"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise InputError(f"FusionConfig.{name}={v!r}: pass a positive number")
+        if not (self.fixed_lag_s >= 0):
+            raise InputError(f"fixed_lag_s={self.fixed_lag_s}: pass 0 (full iSAM2) or a lag in seconds")
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Estimated states, one row per keyframe (ECEF). cov_position_ecef_m2: (N, 3, 3) marginal."""
+
+    estimator: str
+    t_ns: np.ndarray
+    position_ecef_m: np.ndarray
+    velocity_ecef_m_s: np.ndarray
+    ecef_R_body: np.ndarray
+    accel_bias_m_s2: np.ndarray
+    gyro_bias_rad_s: np.ndarray
+    cov_position_ecef_m2: np.ndarray
+    frame_used: np.ndarray  # bool: a solved frame at this keyframe
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+
+@dataclass(frozen=True)
+class FusionResult:
+    online: Trajectory | None
+    smoothed: Trajectory | None
+    mount_misalignment_rad: np.ndarray
+    baro_offset_m: float
+    warnings: tuple[str, ...]
+    timing_s: dict[str, float] = field(default_factory=dict)
+    frames_used: int = 0
+    fixes_rejected: int = 0
+    attitudes_rejected: int = 0
+
+
+FrameSource = Callable[[int, np.ndarray | None], FrameObservation | None]
+
+
+def _imu_params(noise: ImuNoise) -> gtsam.PreintegrationCombinedParams:
+    p = gtsam.PreintegrationCombinedParams(np.zeros(3))  # gravitation comes from the G variables
+    p.setAccelerometerCovariance(np.eye(3) * noise.accel_noise_m_s2_rt_hz**2)
+    p.setGyroscopeCovariance(np.eye(3) * noise.gyro_noise_rad_s_rt_hz**2)
+    p.setIntegrationCovariance(np.eye(3) * 1e-12)
+    p.setBiasAccCovariance(np.eye(3) * noise.accel_bias_rw_m_s2_rt_s**2)
+    p.setBiasOmegaCovariance(np.eye(3) * noise.gyro_bias_rw_rad_s_rt_s**2)
+    p.setOmegaCoriolis(earth.EARTH_RATE_ECEF_RAD_S.copy())
+    return p
+
+
+def _interval_params(noise: ImuNoise, base: gtsam.PreintegrationCombinedParams, f_dev_m_s2: float,
+                     rate_rad_s: float) -> gtsam.PreintegrationCombinedParams:
+    """Preintegration noise for one interval: white noise plus scale-factor/misalignment error of this manoeuvre.
+
+    A turn changes the specific force by f_dev and the rate by w: the
+    sensor's scale and axis errors then act like a bias step the bias state
+    cannot follow; it is added as white noise over the ~1 s interval.
+    """
+    if noise.accel_scale_error * f_dev_m_s2 < 0.2 * noise.accel_noise_m_s2_rt_hz and \
+            noise.gyro_scale_error * rate_rad_s < 0.2 * noise.gyro_noise_rad_s_rt_hz:
+        return base
+    p = _imu_params(noise)
+    p.setAccelerometerCovariance(np.eye(3) * (noise.accel_noise_m_s2_rt_hz**2 + (noise.accel_scale_error * f_dev_m_s2) ** 2))
+    p.setGyroscopeCovariance(np.eye(3) * (noise.gyro_noise_rad_s_rt_hz**2 + (noise.gyro_scale_error * rate_rad_s) ** 2))
+    return p
+
+
+def _isam_params() -> gtsam.ISAM2Params:
+    params = gtsam.ISAM2Params()
+    params.setFactorization("QR")  # Cholesky throws on this badly scaled problem (gtsam 4.3)
+    # Thresholds are on raw tangent deltas (rad, m, m/s): only km-scale moves of
+    # an ECEF position need relinearising these smooth factors (it was O(n) per step).
+    params.relinearizeSkip = 10
+    params.setRelinearizeThreshold(1000.0)
+    return params
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+def _enu_basis(p_ecef: np.ndarray) -> np.ndarray:
+    lat, lon, _ = earth.geodetic_from_ecef(p_ecef)
+    return earth.ecef_R_enu(float(lat), float(lon))
+
+
+class _ImuCursor:
+    """Walks the IMU stream, integrating into a preintegration object between keyframe times."""
+
+    def __init__(self, t_ns: np.ndarray, accel: np.ndarray, gyro: np.ndarray, max_gap_s: float, warn: Callable[[str], None]):
+        self.t, self.f, self.w = t_ns, accel, gyro
+        self.i = 0
+        self.max_gap_ns = int(max_gap_s * NS)
+        self.warn = warn
+
+    def seek(self, t_ns: int) -> None:
+        self.i = max(0, int(np.searchsorted(self.t, t_ns, side="right")) - 1)
+
+    def integrate(self, pim, t_from_ns: int, t_to_ns: int) -> None:
+        """Integrate [t_from, t_to]: samples are instantaneous, so each piece takes the value interpolated
+        at its midpoint (trapezoid; a zero-order hold lags by half a sample, ~20 m in 5 minutes of turns)."""
+        t, n = self.t, len(self.t)
+        i = max(0, int(np.searchsorted(t, t_from_ns, side="right")) - 1)
+        cur = int(t_from_ns)
+        while cur < t_to_ns:
+            t_next = int(t[i + 1]) if i + 1 < n and t[i + 1] > cur else int(t_to_ns)
+            end = min(t_next, int(t_to_ns))
+            if end > cur:
+                if i + 1 < n and t[i] <= cur and t[i + 1] > cur:
+                    span = int(t[i + 1] - t[i])
+                    if span > self.max_gap_ns:
+                        self.warn(f"IMU gap of {span / NS:.3f} s after t={int(t[i])} ns: coasting on the interpolated samples")
+                    w = ((cur + end) / 2 - t[i]) / span
+                    f = self.f[i] * (1 - w) + self.f[i + 1] * w
+                    g = self.w[i] * (1 - w) + self.w[i + 1] * w
+                else:
+                    if end - cur > self.max_gap_ns:
+                        self.warn(f"no IMU samples for {(end - cur) / NS:.3f} s after t={cur} ns: coasting on the last sample")
+                    f, g = self.f[min(i, n - 1)], self.w[min(i, n - 1)]
+                pim.integrateMeasurement(f, g, (end - cur) / NS)
+            cur = end
+            if i + 1 < n and end >= t[i + 1]:
+                i += 1
+
+    def stats(self, t_lo_ns: int, t_hi_ns: int) -> tuple[float, float] | None:
+        """(largest |specific force| - 1 g deviation, largest rate) over the window: the manoeuvre's size."""
+        lo = int(np.searchsorted(self.t, t_lo_ns))
+        hi = int(np.searchsorted(self.t, t_hi_ns, side="right"))
+        if hi <= lo:
+            return None
+        f = np.linalg.norm(self.f[lo:hi], axis=1)
+        w = np.linalg.norm(self.w[lo:hi], axis=1)
+        return float(np.max(np.abs(f - 9.81))), float(np.max(w))
+
+    def mean(self, t_lo_ns: int, t_hi_ns: int) -> tuple[np.ndarray, np.ndarray] | None:
+        lo = int(np.searchsorted(self.t, t_lo_ns))
+        hi = int(np.searchsorted(self.t, t_hi_ns, side="right"))
+        if hi <= lo:
+            return None
+        return self.f[lo:hi].mean(axis=0), self.w[lo:hi].mean(axis=0)
+
+
+def predict_state(pim, pose_i: gtsam.Pose3, v_i: np.ndarray, bias, g_i: np.ndarray) -> tuple[gtsam.Pose3, np.ndarray]:
+    """The state at the end of ``pim`` where the gravity-vector IMU factor's residual is zero.
+
+    ``pim.predict`` leaves out terms the factor has (Earth-rate centrifugal,
+    ~5e-4 m/s per second here), so its prediction is corrected by one step on
+    the factor's own residual (it is linear in position and velocity).
+    """
+    dt = pim.deltaTij()
+    nav = pim.predict(gtsam.NavState(pose_i, v_i), bias)
+    pose_j = gtsam.Pose3(nav.attitude(), np.asarray(nav.position()) + 0.5 * g_i * dt * dt)
+    v_j = np.asarray(nav.velocity()) + g_i * dt
+    vals = gtsam.Values()
+    vals.insert(X(0), pose_i)
+    vals.insert(X(1), pose_j)
+    vals.insert(V(0), np.asarray(v_i, dtype=np.float64))
+    vals.insert(V(1), v_j)
+    vals.insert(B(0), bias)
+    vals.insert(B(1), bias)
+    vals.insert(G(0), np.asarray(g_i, dtype=np.float64))
+    fac = gtsam.CombinedImuFactorWithGravityVector(X(0), V(0), X(1), V(1), B(0), B(1), G(0), pim)
+    r = fac.unwhitenedError(vals)
+    Ri = pose_i.rotation().matrix()
+    # GTSAM's residual is (prediction - state) in frame i
+    pose_j = gtsam.Pose3(pose_j.rotation().compose(gtsam.Rot3.Expmap(r[0:3])), np.asarray(pose_j.translation()) + Ri @ r[3:6])
+    return pose_j, v_j + Ri @ r[6:9]
+
+
+def keyframe_times(frame_t_ns: Sequence[int], t_start_ns: int, t_end_ns: int, interval_s: float) -> np.ndarray:
+    """Frame times inside [start, end], plus fill-in times so no interval exceeds 1.5 x ``interval_s``."""
+    step = int(interval_s * NS)
+    ft = np.asarray([t for t in frame_t_ns if t_start_ns <= t <= t_end_ns], dtype=np.int64)
+    out: list[int] = []
+    last = int(ft[0]) if len(ft) else t_start_ns
+    out.append(last)
+    for t in list(ft[1:]) + [t_end_ns]:
+        t = int(t)
+        while t - last > 1.5 * step:
+            last += step
+            out.append(last)
+        if t > last and (t in ft or t - last >= step // 2):
+            out.append(t)
+            last = t
+    return np.unique(np.asarray(out, dtype=np.int64))
+
+
+class StarInertialEstimator:
+    """Incremental (iSAM2) estimator; ``smooth()`` re-optimises the whole graph afterwards."""
+
+    def __init__(self, config: FusionConfig, imu, body_R_cam_nominal: np.ndarray, *, baro=None):
+        self.cfg = config
+        self.noise = ImuNoise.from_grade(config.imu_grade)
+        self.params = _imu_params(self.noise)
+        self.R_bc0 = np.asarray(body_R_cam_nominal, dtype=np.float64)
+        self.warnings: list[str] = []
+        self._warned: set[str] = set()
+        self.imu = _ImuCursor(np.asarray(imu.t_ns), np.asarray(imu.accel_body_m_s2), np.asarray(imu.gyro_body_rad_s),
+                              config.max_imu_gap_s, self._warn)
+        self.baro = baro  # (t_ns, height_m, sigma_m) arrays or None
+        self.graph = gtsam.NonlinearFactorGraph()  # everything, for the batch smoother
+        self.fix_factor_index: dict[int, int] = {}
+        self.frames: dict[int, FrameObservation] = {}
+        self.t: list[int] = []
+        self.frame_used: list[bool] = []
+        self.pims: list = []
+        if config.fixed_lag_s > 0:
+            self.smoother = gtsam.IncrementalFixedLagSmoother(config.fixed_lag_s, _isam_params())
+        else:
+            self.smoother = None
+        self.isam = gtsam.ISAM2(_isam_params())
+        self.online_rows: list[tuple] = []
+        self.fixes_rejected = 0
+        self.attitudes_rejected = 0
+        self.current: dict | None = None
+        self.lm_iterations: list[int] = []
+
+    # -- helpers ---------------------------------------------------------------------
+
+    def _warn(self, message: str) -> None:
+        key = message.split(" after ")[0] if message.startswith("IMU gap") else message
+        self.warnings.append(message)
+        if key not in self._warned or not message.startswith("IMU gap"):
+            warnings.warn(message, FusionWarning, stacklevel=3)
+        self._warned.add(key)
+
+    def _baro_near(self, t_ns: int) -> tuple[float, float] | None:
+        if self.baro is None or len(self.baro[0]) == 0:
+            return None
+        tb = self.baro[0]
+        i = int(np.searchsorted(tb, t_ns))
+        best = None
+        for j in (i - 1, i):
+            if 0 <= j < len(tb) and abs(int(tb[j]) - t_ns) <= 0.06 * NS:
+                if best is None or abs(int(tb[j]) - t_ns) < abs(int(tb[best]) - t_ns):
+                    best = j
+        if best is None:
+            return None
+        return float(self.baro[1][best]), float(self.baro[2][best])
+
+    def _vertical_body(self, t_ns: int, obs: FrameObservation, R: np.ndarray, v: np.ndarray, bias) -> np.ndarray | None:
+        """Accelerometer vertical over the exposure, corrected by bias, Coriolis and centripetal acceleration."""
+        half = int(0.5 * (obs.exposure_s if np.isfinite(obs.exposure_s) else 0.5) * NS)
+        m = self.imu.mean(t_ns - half, t_ns + half)
+        if m is None:
+            return None
+        f, w = m
+        f = f - bias.accelerometer()
+        w_eb = w - bias.gyroscope() - R.T @ earth.EARTH_RATE_ECEF_RAD_S
+        a_ecef = np.cross(R @ w_eb, v) + 2.0 * np.cross(earth.EARTH_RATE_ECEF_RAD_S, v)
+        up = f - R.T @ a_ecef
+        n = float(np.linalg.norm(up))
+        if n < 1.0:
+            return None
+        return up / n, w_eb, n
+
+    def _fix_point(self, obs: FrameObservation, f: np.ndarray, w: np.ndarray, R: np.ndarray, v: np.ndarray,
+                   b6: np.ndarray, mount_rotvec: np.ndarray, h: float) -> tuple[np.ndarray, float, float]:
+        """Zenith fix (ECEF point at height h) for a given bias, velocity and mount: the measurement function."""
+        W = earth.EARTH_RATE_ECEF_RAD_S
+        w_eb = w - b6[3:] - R.T @ W
+        a_ecef = np.cross(R @ w_eb, v) + 2.0 * np.cross(W, v)
+        up = f - b6[:3] - R.T @ a_ecef
+        g_mag = float(np.linalg.norm(up))
+        up_cam = (self.R_bc0 @ gtsam.Rot3.Expmap(mount_rotvec).matrix()).T @ (up / g_mag)
+        zen = _unit(obs.ecef_R_cam @ up_cam)
+        lat = math.degrees(math.asin(zen[2]))
+        lon = math.degrees(math.atan2(zen[1], zen[0]))
+        return earth.ecef_from_geodetic(lat, lon, h), g_mag, float(np.linalg.norm(w_eb))
+
+    def _fix_factor(self, k: int, obs: FrameObservation, R: np.ndarray, p: np.ndarray, v: np.ndarray, bias, M_hat: np.ndarray,
+                    gate: bool):
+        """Horizontal position factor from the frame's zenith, on (X, V, B, M).
+
+        The vertical is the accelerometer's over the exposure minus the
+        estimate's bias, Coriolis and centripetal (gyro x velocity) terms, so
+        the fix is a function of bias, velocity and mount: the factor carries
+        that dependence (Jacobians by finite differences at the estimate), and
+        the graph's uncertainty in them reaches the fix.
+        """
+        half = int(0.5 * (obs.exposure_s if np.isfinite(obs.exposure_s) else 0.5) * NS)
+        m = self.imu.mean(obs.t_ns - half, obs.t_ns + half)
+        if m is None:
+            return None
+        f, w = m
+        _, _, h = earth.geodetic_from_ecef(p)
+        b6 = np.r_[bias.accelerometer(), bias.gyroscope()]
+        m0 = np.asarray(gtsam.Rot3.Logmap(gtsam.Rot3(M_hat)))
+        p0, g_mag, rate = self._fix_point(obs, f, w, R, v, b6, m0, float(h))
+        if g_mag < 1.0:
+            return None
+        E = _enu_basis(p0)[:, :2]  # east, north at the fix
+        J = np.zeros((2, 12))  # columns: velocity (3), bias acc+gyro (6), mount (3)
+        for j, (step, which) in enumerate([(0.1, "v")] * 3 + [(1e-4, "b")] * 6 + [(1e-5, "m")] * 3):
+            dv, db, dm = np.zeros(3), np.zeros(6), np.zeros(3)
+            {"v": dv, "b": db, "m": dm}[which][(j if j < 3 else j - 3 if j < 9 else j - 9)] = step
+            pj = self._fix_point(obs, f, w, R, v + dv, b6 + db, m0 + dm, float(h))[0]
+            J[:, j] = E.T @ (pj - p0) / step
+        re = 6_371_000.0
+        turn = rate * float(np.linalg.norm(v))
+        sa = math.hypot(self.cfg.vehicle_accel_sigma_m_s2, 0.05 * turn)
+        sn = self.noise.accel_noise_m_s2_rt_hz / math.sqrt(max(obs.exposure_s, 0.05))
+        plate = math.sqrt(max(np.trace(obs.attitude_cov_cam_rad2[:2, :2]) / 2.0, 0.0))
+        sig_h = re * math.sqrt((sa / g_mag) ** 2 + (sn / g_mag) ** 2 + plate**2)
+        d = E.T @ (p0 - p)
+        if gate and math.hypot(d[0], d[1]) > self.cfg.fix_gate_sigma * math.hypot(sig_h, self._pos_sigma_h(k)):
+            self.fixes_rejected += 1
+            self._warn(f"fix at t={obs.t_ns} ns rejected: {math.hypot(d[0], d[1]):.0f} m from the prediction "
+                       f"(gate {self.cfg.fix_gate_sigma} sigma)")
+            return None
+        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber_k),
+                                               gtsam.noiseModel.Isotropic.Sigma(2, sig_h))
+        return factors.linearised_fix(X(k), V(k), B(k), M(k), p0, E, J, v, b6, M_hat, noise)
+
+    def _pos_sigma_h(self, k: int) -> float:
+        return self._last_sigma_h if hasattr(self, "_last_sigma_h") else self.cfg.initial_position_sigma_m
+
+    def _attitude_factor(self, k: int, obs: FrameObservation, R_pred: np.ndarray, M_hat: np.ndarray, omega_cam: float):
+        floor = math.radians(self.cfg.attitude_floor_arcsec / 3600.0)
+        timing = self.cfg.frame_time_sigma_s * omega_cam
+        cov = np.asarray(obs.attitude_cov_cam_rad2) + (floor**2 + timing**2) * np.eye(3)
+        Rbc = self.R_bc0 @ M_hat
+        innov = math.degrees(float(np.linalg.norm(gtsam.Rot3.Logmap(gtsam.Rot3(obs.ecef_R_cam.T @ R_pred @ Rbc))))) * 3600
+        if self._attitude_known and innov > max(self.cfg.attitude_gate_arcsec, 6 * self._att_sigma_arcsec):
+            self.attitudes_rejected += 1
+            self._warn(f"plate attitude at t={obs.t_ns} ns rejected: {innov:.0f}\" from the prediction (false match?)")
+            return None
+        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber_k),
+                                               gtsam.noiseModel.Gaussian.Covariance(cov))
+        return factors.camera_attitude(X(k), M(k), obs.ecef_R_cam, self.R_bc0, noise)
+
+    # -- the incremental pass --------------------------------------------------------
+
+    def initialise(self, t_ns: int, obs: FrameObservation, known: "KnownState | None" = None) -> bool:
+        """First state at a solved frame: attitude from the plate, position from an uncorrected fix.
+
+        ``known``: position and velocity known at the start (e.g. the last GNSS
+        solution before it was lost), with their sigmas.
+        """
+        self.imu.seek(t_ns)
+        R = obs.ecef_R_cam @ self.R_bc0.T
+        zero_bias = gtsam.imuBias.ConstantBias()
+        # rough fix at an arbitrary point on the zenith line: vertical from the raw accelerometer
+        got = self._vertical_body(t_ns, obs, R, np.zeros(3), zero_bias)
+        if got is None:
+            return False
+        up_cam = self.R_bc0.T @ got[0]
+        zen = _unit(obs.ecef_R_cam @ up_cam)
+        h0 = 0.0
+        b = self._baro_near(t_ns)
+        if b is not None:
+            h0 = b[0]
+        lat, lon = math.degrees(math.asin(zen[2])), math.degrees(math.atan2(zen[1], zen[0]))
+        p = earth.ecef_from_geodetic(lat, lon, h0)
+        # The raw fix is off by the turn-on bias and the mount error (1 mg ~ 6 km, 0.1 deg ~ 11 km).
+        # A prior as wide as a consumer IMU's 10 mg (~70 km) was measured to make the online
+        # estimate diverge (linearisation far from the truth), so it stays at 30 km.
+        s = self.cfg.initial_position_sigma_m
+        v0, sv = np.zeros(3), self.cfg.initial_velocity_sigma_m_s
+        if known is not None:
+            p, s = np.asarray(known.position_ecef_m, dtype=np.float64), known.position_sigma_m
+            v0, sv = np.asarray(known.velocity_ecef_m_s, dtype=np.float64), known.velocity_sigma_m_s
+        E = _enu_basis(p)
+        pose = gtsam.Pose3(gtsam.Rot3(R), p)
+        values = gtsam.Values()
+        graph = gtsam.NonlinearFactorGraph()
+        values.insert(X(0), pose)
+        values.insert(V(0), v0)
+        values.insert(B(0), zero_bias)
+        values.insert(M(0), gtsam.Rot3())
+        values.insert(Z(0), np.zeros(1))
+        cov_t_body = R.T @ E @ np.diag([s**2, s**2, 200.0**2]) @ E.T @ R
+        cov6 = np.zeros((6, 6))
+        cov6[:3, :3] = np.eye(3) * math.radians(0.5) ** 2  # the plate, before the mount is known
+        cov6[3:, 3:] = cov_t_body
+        graph.add(gtsam.PriorFactorPose3(X(0), pose, gtsam.noiseModel.Gaussian.Covariance(cov6)))
+        graph.add(gtsam.PriorFactorVector(V(0), v0, gtsam.noiseModel.Isotropic.Sigma(3, sv)))
+        nb = self.noise
+        graph.add(gtsam.PriorFactorConstantBias(B(0), zero_bias, gtsam.noiseModel.Diagonal.Sigmas(
+            np.r_[np.full(3, nb.accel_turn_on_sigma_m_s2), np.full(3, nb.gyro_turn_on_sigma_rad_s)])))
+        graph.add(gtsam.PriorFactorRot3(M(0), gtsam.Rot3(), gtsam.noiseModel.Isotropic.Sigma(3, math.radians(self.cfg.mount_sigma_deg))))
+        graph.add(gtsam.PriorFactorVector(Z(0), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, self.cfg.baro_offset_sigma_m)))
+        for i in range(graph.size()):
+            self.graph.add(graph.at(i))  # the priors belong to the batch problem too
+        self._attitude_known = False
+        self._att_sigma_arcsec = 1800.0
+        self._last_sigma_h = s
+        self.t = [t_ns]
+        self.frames[0] = obs
+        self.frame_used = [True]
+        self.current = dict(pose=pose, v=v0, bias=zero_bias, M=np.eye(3))
+        self._add_frame_factors(0, obs, graph, values, gate=False)
+        self._add_baro(0, t_ns, graph)
+        self._update(graph, values, {X(0): t_ns, V(0): t_ns, B(0): t_ns, M(0): t_ns, Z(0): t_ns})
+        return True
+
+    def _add_frame_factors(self, k: int, obs: FrameObservation, graph, values, gate: bool) -> None:
+        cur = self.current
+        R, p, v, bias, Mh = cur["pose"].rotation().matrix(), np.asarray(cur["pose"].translation()), cur["v"], cur["bias"], cur["M"]
+        if self.cfg.coupling == "tight":
+            m = self.imu.mean(obs.t_ns - NS // 20, obs.t_ns + NS // 20)
+            omega = float(np.linalg.norm(m[1])) if m is not None else 0.0
+            af = self._attitude_factor(k, obs, R, Mh, omega)
+            if af is not None:
+                graph.add(af)
+                self.graph.add(af)
+        if self.cfg.use_fixes:
+            ff = self._fix_factor(k, obs, R, p, v, bias, Mh, gate)
+            if ff is not None:
+                self.fix_factor_index[k] = self.graph.size()
+                graph.add(ff)
+                self.graph.add(ff)
+
+    def _add_baro(self, k: int, t_ns: int, graph) -> None:
+        b = self._baro_near(t_ns)
+        if b is None:
+            if self.baro is not None and len(self.baro[0]):
+                return  # a barometer gap: coast
+            # no barometer at all: hold the height loosely at its start so the vertical channel cannot run away
+            if not hasattr(self, "_h_hold"):
+                self._h_hold = float(earth.geodetic_from_ecef(np.asarray(self.current["pose"].translation()))[2])
+            b = (self._h_hold, self.cfg.no_baro_height_sigma_m)
+        f = factors.baro_height(X(k), Z(k), b[0], math.hypot(b[1], self.cfg.baro_sigma_m))
+        graph.add(f)
+        self.graph.add(f)
+
+    def _update(self, graph, values, stamps: dict[int, int]) -> None:
+        for i in range(graph.size()):
+            pass
+        if self.smoother is not None:
+            ts = gtsam.FixedLagSmootherKeyTimestampMap()
+            for key, t in stamps.items():
+                ts.insert((key, t / NS))
+            self.smoother.update(graph, values, ts)
+        else:
+            self.isam.update(graph, values)
+
+    def _estimate(self, k: int) -> tuple:
+        src = self.smoother if self.smoother is not None else self.isam
+        if self.smoother is not None:
+            sm = self.smoother
+            pose, v = sm.calculateEstimatePose3(X(k)), sm.calculateEstimateVector(V(k))
+            bias, Mr = sm.calculateEstimateConstantBias(B(k)), sm.calculateEstimateRot3(M(k))
+            cov = sm.marginalCovariance(X(k))
+        else:
+            pose = src.calculateEstimatePose3(X(k))
+            v = src.calculateEstimateVector(V(k))
+            bias = src.calculateEstimateConstantBias(B(k))
+            Mr = src.calculateEstimateRot3(M(k))
+            cov = src.marginalCovariance(X(k))
+        R = pose.rotation().matrix()
+        cov_p = R @ cov[3:, 3:] @ R.T
+        return pose, np.asarray(v), bias, Mr.matrix(), cov, cov_p
+
+    def step(self, t_ns: int, obs: FrameObservation | None) -> None:
+        """Add the keyframe at ``t_ns`` (with its frame, if solved) and update the online estimate."""
+        k = len(self.t)
+        t_prev = self.t[-1]
+        if t_ns <= t_prev:
+            self._warn(f"keyframe at t={t_ns} ns is not after the last one ({t_prev} ns): skipped (stamp out of order)")
+            return
+        cur = self.current
+        m = self.imu.stats(t_prev, t_ns)
+        params = self.params if m is None else _interval_params(self.noise, self.params, *m)
+        pim = gtsam.PreintegratedCombinedMeasurements(params, cur["bias"])
+        self.imu.integrate(pim, t_prev, t_ns)
+        pose_i, v_i = cur["pose"], cur["v"]
+        p_i = np.asarray(pose_i.translation())
+        g_i = factors.gravitation_and_gradient(p_i)[0]
+        pose_j, v_j = predict_state(pim, pose_i, v_i, cur["bias"], g_i)
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        values.insert(X(k), pose_j)
+        values.insert(V(k), v_j)
+        values.insert(B(k), cur["bias"])
+        values.insert(G(k - 1), g_i)
+        values.insert(M(k), gtsam.Rot3(cur["M"]))
+        values.insert(Z(k), np.array([cur.get("z", 0.0)]))
+        dt_s = (t_ns - t_prev) / NS
+        graph.add(gtsam.BetweenFactorRot3(M(k - 1), M(k), gtsam.Rot3(), gtsam.noiseModel.Isotropic.Sigma(
+            3, math.radians(self.cfg.mount_rw_arcsec_rt_s / 3600.0) * math.sqrt(dt_s))))
+        graph.add(gtsam.BetweenFactorVector(Z(k - 1), Z(k), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(
+            1, self.cfg.baro_drift_m_rt_s * math.sqrt(dt_s))))
+        for i in (graph.size() - 2, graph.size() - 1):
+            self.graph.add(graph.at(i))
+        imu_f = gtsam.CombinedImuFactorWithGravityVector(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), G(k - 1), pim)
+        link = factors.gravity_link(X(k - 1), G(k - 1), self.cfg.gravity_sigma_m_s2)
+        for f in (imu_f, link):
+            graph.add(f)
+            self.graph.add(f)
+        self.t.append(t_ns)
+        self.frame_used.append(obs is not None)
+        self.current = dict(pose=pose_j, v=v_j, bias=cur["bias"], M=cur["M"], z=cur.get("z", 0.0))
+        if obs is not None:
+            self.frames[k] = obs
+            self._add_frame_factors(k, obs, graph, values, gate=True)
+        self._add_baro(k, t_ns, graph)
+        try:
+            self._update(graph, values, {X(k): t_ns, V(k): t_ns, B(k): t_ns, G(k - 1): t_prev, M(k): t_ns, Z(k): t_ns})
+        except RuntimeError as exc:  # keep the run alive: drop this keyframe's frame factors and retry
+            self._warn(f"iSAM2 update at t={t_ns} ns failed ({exc}); retried without the frame")
+            raise
+        pose, v, bias, Mh, cov, cov_p = self._estimate(k)
+        if not (np.all(np.isfinite(np.asarray(pose.translation()))) and np.all(np.isfinite(cov_p))):
+            raise InputError("non-finite estimate")
+        if obs is not None and self.cfg.coupling == "tight":
+            self._attitude_known = True
+            self._att_sigma_arcsec = math.degrees(math.sqrt(max(np.max(np.linalg.eigvalsh(cov[:3, :3])), 0.0))) * 3600
+        E = _enu_basis(np.asarray(pose.translation()))
+        ce = E.T @ cov_p @ E
+        self._last_sigma_h = math.sqrt(max(ce[0, 0] + ce[1, 1], 0.0))
+        z = self._baro_offset(k)
+        self.current = dict(pose=pose, v=v, bias=bias, M=Mh, z=z)
+        self.online_rows.append((t_ns, np.asarray(pose.translation()), v, pose.rotation().matrix(), bias.accelerometer(),
+                                 bias.gyroscope(), cov_p, obs is not None, Mh, z))
+
+    def rollback(self) -> None:
+        """Forget a keyframe whose update failed: its states and factors leave the batch graph."""
+        k = len(self.online_rows)
+        if len(self.t) <= k:
+            return
+        del self.t[k:], self.frame_used[k:]
+        self.frames = {i: o for i, o in self.frames.items() if i < k}
+        dropped = {X(k), V(k), B(k), M(k), Z(k), G(k - 1)}
+        keep = gtsam.NonlinearFactorGraph()
+        index = {}
+        for i in range(self.graph.size()):
+            f = self.graph.at(i)
+            if f is None or any(key in dropped for key in f.keys()):
+                continue
+            for kk, ii in self.fix_factor_index.items():
+                if ii == i:
+                    index[kk] = keep.size()
+            keep.add(f)
+        self.graph = keep
+        self.fix_factor_index = index
+
+    def record_first(self) -> None:
+        pose, v, bias, Mh, cov, cov_p = self._estimate(0)
+        z = self._baro_offset(0)
+        self.current = dict(pose=pose, v=v, bias=bias, M=Mh, z=z)
+        self.online_rows.insert(0, (self.t[0], np.asarray(pose.translation()), v, pose.rotation().matrix(),
+                                    bias.accelerometer(), bias.gyroscope(), cov_p, True, Mh, z))
+
+    def online_trajectory(self) -> Trajectory:
+        return _rows_to_trajectory("online", self.online_rows)
+
+    # -- batch ------------------------------------------------------------------------
+
+    def smooth(self) -> tuple[Trajectory, np.ndarray, float]:
+        """Gauss-Newton over the whole graph from the online estimate; covariances from marginals."""
+        if self.smoother is not None:
+            # the fixed-lag smoother has forgotten old states: start from the online estimates
+            values = self._values_from_rows()
+        else:
+            values = self.isam.calculateEstimate()
+        n = len(self.t)
+        # Gauss-Newton with QR (LM crawled here: its damping fights the weakly
+        # observable bias/position mode); the fix factors are rebuilt at each
+        # pass's estimate; covariances from one iSAM2 (QR) on the final graph.
+        bayes_tree = None
+        for _ in range(max(1, self.cfg.smoothing_passes)):
+            graph = self._graph_with_fixes(values) if self.cfg.use_fixes else self.graph
+            ordering = graph.orderingCOLAMD()
+            for _ in range(3):
+                bayes_tree = graph.linearize(values).eliminateMultifrontal(ordering, gtsam.EliminateQR)
+                delta = bayes_tree.optimize()
+                values = values.retract(delta)
+                if max(np.max(np.abs(delta.at(X(k))[3:])) for k in range(0, n, max(1, n // 50))) < 0.5:
+                    break
+        # marginals through iSAM2 (QR): the Bayes tree's own marginals use Cholesky, which throws here
+        isam = gtsam.ISAM2(_isam_params())
+        isam.update(graph, values)
+        rows = []
+        for k in range(n):
+            pose = values.atPose3(X(k))
+            R = pose.rotation().matrix()
+            cov = isam.marginalCovariance(X(k))
+            bias = values.atConstantBias(B(k))
+            rows.append((self.t[k], np.asarray(pose.translation()), np.asarray(values.atVector(V(k))), R,
+                         bias.accelerometer(), bias.gyroscope(), R @ cov[3:, 3:] @ R.T, self.frame_used[k]))
+        return (_rows_to_trajectory("smoothed", rows), _mount_rotvec(values.atRot3(M(n - 1)).matrix()),
+                float(values.atVector(Z(n - 1))[0]))
+
+    def _with_priors(self, graph):
+        return graph  # priors are in self.graph already (added at initialisation)
+
+    def _graph_with_fixes(self, values) -> gtsam.NonlinearFactorGraph:
+        """The graph with every fix factor rebuilt at the current estimate (bias, velocity, attitude)."""
+        out = gtsam.NonlinearFactorGraph()
+        fix_idx = set(self.fix_factor_index.values())
+        for i in range(self.graph.size()):
+            if i not in fix_idx:
+                out.add(self.graph.at(i))
+        for k in self.fix_factor_index:
+            M_hat = values.atRot3(M(k)).matrix()
+            pose = values.atPose3(X(k))
+            f = self._fix_factor(k, self.frames[k], pose.rotation().matrix(), np.asarray(pose.translation()),
+                                 np.asarray(values.atVector(V(k))), values.atConstantBias(B(k)), M_hat, gate=False)
+            if f is not None:
+                out.add(f)
+        return out
+
+    def _values_from_rows(self) -> gtsam.Values:
+        values = gtsam.Values()
+        for k, row in enumerate(self.online_rows):
+            t, p, v, R, ba, bg = row[:6]
+            values.insert(X(k), gtsam.Pose3(gtsam.Rot3(R), p))
+            values.insert(V(k), np.asarray(v))
+            values.insert(B(k), gtsam.imuBias.ConstantBias(ba, bg))
+            if k + 1 < len(self.online_rows):
+                values.insert(G(k), factors.gravitation_and_gradient(np.asarray(p))[0])
+            values.insert(M(k), gtsam.Rot3(row[8]))
+            values.insert(Z(k), np.array([row[9]]))
+        return values
+
+    def _baro_offset(self, k: int) -> float:
+        src = self.smoother if self.smoother is not None else self.isam
+        return float(src.calculateEstimateVector(Z(k))[0])
+
+
+def _mount_rotvec(M: np.ndarray) -> np.ndarray:
+    return np.asarray(gtsam.Rot3.Logmap(gtsam.Rot3(M)))
+
+
+def _rows_to_trajectory(name: str, rows: list[tuple]) -> Trajectory:
+    if not rows:
+        z = np.zeros((0, 3))
+        return Trajectory(name, np.zeros(0, np.int64), z, z, np.zeros((0, 3, 3)), z, z, np.zeros((0, 3, 3)), np.zeros(0, bool))
+    cols = list(zip(*rows))
+    return Trajectory(name, np.asarray(cols[0], dtype=np.int64), np.asarray(cols[1]), np.asarray(cols[2]), np.asarray(cols[3]),
+                      np.asarray(cols[4]), np.asarray(cols[5]), np.asarray(cols[6]), np.asarray(cols[7], dtype=bool))
+
+
+def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_nominal: np.ndarray,
+               config: FusionConfig = FusionConfig(), *, baro=None, smooth: bool = True,
+               known_start: Callable[[int], KnownState | None] | None = None,
+               progress: Callable[[str], None] | None = None) -> FusionResult:
+    """Run the estimator over a recorded flight in time order (as if live), then smooth the whole graph.
+
+    imu: ``ImuStream``. frame_t_ns: mid-exposure stamps of the frames.
+    observe(i, up_cam_guess) -> FrameObservation or None (frame i refused);
+    up_cam_guess is the estimate's vertical in the camera frame (for
+    refraction), None before the first fix. baro: (t_ns, height_m, sigma_m).
+    """
+    if len(imu) < 2:
+        raise InputError("the flight has fewer than 2 IMU samples: the estimator needs /imu")
+    est = StarInertialEstimator(config, imu, body_R_cam_nominal, baro=baro)
+    timing = {"solve_s": 0.0, "estimate_s": 0.0, "smooth_s": 0.0}
+    frame_t = np.asarray(frame_t_ns, dtype=np.int64)
+    t_imu0, t_imu1 = int(imu.t_ns[0]), int(imu.t_ns[-1])
+    order = np.argsort(frame_t, kind="stable")
+    if np.any(np.diff(frame_t) < 0):
+        est._warn("frame stamps are not in time order: frames are taken in stamp order")
+    inside = [int(i) for i in order if t_imu0 <= frame_t[i] <= t_imu1]
+    # first solved frame starts the estimate
+    start = None
+    for n, i in enumerate(inside):
+        t0 = time.perf_counter()
+        obs = observe(i, None)
+        timing["solve_s"] += time.perf_counter() - t0
+        if obs is not None:
+            t1 = time.perf_counter()
+            known = known_start(int(frame_t[i])) if known_start is not None else None
+            if est.initialise(int(frame_t[i]), obs, known):
+                start = n
+                timing["estimate_s"] += time.perf_counter() - t1
+                break
+    if start is None:
+        raise InputError("no frame of the flight could be solved: the estimator needs at least one star fix to start")
+    est.record_first()
+    remaining = inside[start + 1:]
+    frame_at = {int(frame_t[i]): i for i in remaining}
+    kts = keyframe_times([int(frame_t[i]) for i in remaining], est.t[0], t_imu1, config.keyframe_interval_s)
+    used = 1
+    for j, t in enumerate(kts[1:]):
+        t = int(t)
+        obs = None
+        if t in frame_at:
+            cur = est.current
+            R = cur["pose"].rotation().matrix()
+            p = np.asarray(cur["pose"].translation())
+            # predicted vertical for the frame's refraction: the local normal at the estimate
+            lat, lon, _ = earth.geodetic_from_ecef(p)
+            up_body = R.T @ earth.ecef_R_enu(float(lat), float(lon))[:, 2]
+            up_cam = (est.R_bc0 @ cur["M"]).T @ up_body
+            t0 = time.perf_counter()
+            obs = observe(frame_at[t], up_cam)
+            timing["solve_s"] += time.perf_counter() - t0
+        t1 = time.perf_counter()
+        try:
+            est.step(t, obs)
+        except (RuntimeError, InputError) as exc:  # solver failure or a non-finite estimate: keep what was estimated
+            est.rollback()
+            est._warn(f"the estimator failed at t={t} ns ({str(exc).strip().splitlines()[0]}); "
+                      "the estimate ends at the keyframe before")
+            break
+        timing["estimate_s"] += time.perf_counter() - t1
+        used += obs is not None
+        if progress and j % 100 == 0:
+            progress(f"fusion: {j + 1}/{len(kts) - 1} keyframes, {used} frames used")
+    online = est.online_trajectory()
+    smoothed, mount, baro_off = None, np.asarray(gtsam.Rot3.Logmap(gtsam.Rot3(est.current["M"]))), 0.0
+    if smooth:
+        t2 = time.perf_counter()
+        smoothed, mount, baro_off = est.smooth()
+        timing["smooth_s"] = time.perf_counter() - t2
+    return FusionResult(online, smoothed, mount, baro_off, tuple(est.warnings), timing, used, est.fixes_rejected,
+                        est.attitudes_rejected)

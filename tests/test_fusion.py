@@ -1,0 +1,172 @@
+"""The star-inertial estimator end to end on short simulated flights, and its handling of bad data.
+
+Frames are modelled from the truth (starfusion.fusion.plate_model) so that a
+flight of a few minutes runs in seconds; tests/test_fusion_cli.py runs the
+rendered-frame path through the CLI.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from starfusion import earth
+from starfusion.flightlog import read_flight_log
+from starfusion.flightlog.types import ImuStream
+from starfusion.fusion import FrameObservation, FusionConfig, FusionWarning, run_fusion
+from starfusion.fusion.flightlog_fusion import baro_heights
+from starfusion.fusion.plate_model import modelled_observations
+from starfusion.sim.imu import NOMINAL_BODY_R_CAM
+from starfusion.sim.simulate import SimulationConfig, simulate_flight
+
+NS = 1_000_000_000
+DURATION_S = 240.0
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    path = tmp_path_factory.mktemp("fusion") / "flight.mcap"
+    simulate_flight(SimulationConfig(profile="fixed_wing", duration_s=DURATION_S, frame_rate_hz=0, imu_grade="tactical",
+                                     truth_rate_hz=50, seed=31), path, progress=None)
+    log = read_flight_log(path)
+    rng = np.random.default_rng(31)
+    t0 = int(log.imu.t_ns[0])
+    t_true = np.arange(t0 + NS // 2, int(log.imu.t_ns[-1]) - NS // 2, NS, dtype=np.int64)
+    obs = modelled_observations(log, t_true, rng)
+    return log, t_true, obs
+
+
+def _run(log, stamps, obs, imu=None, cfg=FusionConfig(), smooth=True):
+    return run_fusion(log.imu if imu is None else imu, stamps, lambda i, up: obs[i], NOMINAL_BODY_R_CAM, cfg,
+                      baro=baro_heights(log), smooth=smooth)
+
+
+def _horizontal_error_m(log, traj) -> np.ndarray:
+    tr = log.truth
+    i = np.clip(np.searchsorted(tr.t_ns, traj.t_ns), 0, len(tr.t_ns) - 1)
+    lat_t, lon_t, _ = earth.geodetic_from_ecef(tr.position_ecef_m[i])
+    lat, lon, _ = earth.geodetic_from_ecef(traj.position_ecef_m)
+    n, e = earth.north_east_error_m(lat_t, lon_t, lat, lon)
+    return np.hypot(n, e)
+
+
+@pytest.fixture(scope="module")
+def clean(flight):
+    log, t, obs = flight
+    return _run(log, t, obs)
+
+
+def test_fusion_beats_single_fixes_and_is_consistent(flight, clean):
+    """4 minutes, unknown start: better than single fixes with the accelerometer vertical, and honest.
+
+    In 4 minutes the body-fixed errors (1 mg turn-on bias ~ 6 km, 0.1 deg mount
+    ~ 11 km) are only partly separated by the turns, so the test asks for
+    consistency and a gain over the baseline, not for the 30-minute figures
+    (tools/bench_fusion.py).
+    """
+    from starfusion.fusion.flightlog_fusion import single_frame_fixes
+
+    log, t, obs = flight
+    err = _horizontal_error_m(log, clean.smoothed)
+    tf, pf = single_frame_fixes(log.imu, t, obs, NOMINAL_BODY_R_CAM)
+    tr = log.truth
+    i = np.clip(np.searchsorted(tr.t_ns, tf), 0, len(tr.t_ns) - 1)
+    lat_t, lon_t, _ = earth.geodetic_from_ecef(tr.position_ecef_m[i])
+    lat, lon, _ = earth.geodetic_from_ecef(pf)
+    base = np.hypot(*earth.north_east_error_m(lat_t, lon_t, lat, lon))
+    assert np.sqrt(np.mean(err**2)) < np.sqrt(np.mean(base**2))
+    assert clean.frames_used >= 0.3 * len(obs)
+    # covariance honest: the horizontal error inside 3 sigma of the marginal (trace of the 3x3, conservative)
+    sig = np.sqrt(np.trace(clean.smoothed.cov_position_ecef_m2, axis1=1, axis2=2))
+    assert np.all(np.isfinite(sig))
+    assert np.mean(err < 3 * sig) > 0.9
+    # the online estimate exists at every keyframe and is causal and finite
+    assert len(clean.online) == len(clean.smoothed)
+    assert np.all(np.isfinite(clean.online.position_ecef_m))
+    assert np.all(np.diff(clean.online.t_ns) > 0)
+
+
+def test_nan_imu_samples_are_dropped_with_a_warning(flight, clean, tmp_path):
+    """NaN samples in /imu: the reader drops them (reported), the estimator coasts over the hole."""
+    import io
+
+    from starfusion.flightlog.types import IssueKind
+    from test_flightlog import imu_file  # a foreign writer: ours refuses NaN samples
+
+    log, t, obs = flight
+    bad = log.imu.accel_body_m_s2.copy()
+    bad[5000:5010] = np.nan
+    read = read_flight_log(io.BytesIO(imu_file(log.imu.t_ns, bad, log.imu.gyro_body_rad_s)))
+    assert len(read.imu) == len(log.imu) - 10
+    assert read.issues_of(IssueKind.NONFINITE)
+    with pytest.warns(FusionWarning, match="IMU gap"):
+        res = _run(log, t, obs, imu=read.imu, smooth=False)
+    err = _horizontal_error_m(log, res.online)
+    err_clean = _horizontal_error_m(log, clean.online)
+    assert np.sqrt(np.mean(err**2)) < 1.5 * np.sqrt(np.mean(err_clean**2)) + 100.0
+
+
+def test_imu_gap_is_coasted_with_a_warning(flight, clean):
+    log, t, obs = flight
+    imu = log.imu
+    keep = np.ones(len(imu), bool)
+    keep[12000:12200] = False  # 2 s without IMU
+    gappy = ImuStream(imu.t_ns[keep], imu.accel_body_m_s2[keep], imu.gyro_body_rad_s[keep])
+    with pytest.warns(FusionWarning, match="IMU gap of 2.0"):
+        res = _run(log, t, obs, imu=gappy)
+    err = _horizontal_error_m(log, res.smoothed)
+    err_clean = _horizontal_error_m(log, clean.smoothed)
+    assert np.sqrt(np.mean(err**2)) < 1.5 * np.sqrt(np.mean(err_clean**2)) + 100.0
+
+
+def test_frame_stamped_out_of_order_is_warned_and_used_in_time_order(flight, clean):
+    log, t, obs = flight
+    t2, obs2 = t.copy(), list(obs)
+    i, j = 100, 101
+    t2[[i, j]] = t2[[j, i]]
+    obs2[i], obs2[j] = obs2[j], obs2[i]
+    with pytest.warns(FusionWarning, match="not in time order"):
+        res = _run(log, t2, obs2, smooth=False)
+    assert np.all(np.diff(res.online.t_ns) > 0)
+    err = _horizontal_error_m(log, res.online)
+    err_clean = _horizontal_error_m(log, clean.online)
+    assert abs(np.sqrt(np.mean(err**2)) - np.sqrt(np.mean(err_clean**2))) < 0.2 * np.sqrt(np.mean(err_clean**2)) + 50
+
+
+def test_wild_plate_solution_is_rejected_not_followed(flight, clean):
+    """A false match (attitude 2 deg off) late in the flight: rejected with a warning, track unmoved."""
+    from starfusion.strapdown import so3_exp
+
+    log, t, obs = flight
+    k = next(i for i in range(200, len(obs)) if obs[i] is not None)
+    obs2 = list(obs)
+    o = obs2[k]
+    obs2[k] = dataclasses.replace(o, ecef_R_cam=o.ecef_R_cam @ so3_exp(np.radians([2.0, -1.0, 0.5])))
+    with pytest.warns(FusionWarning, match="rejected"):
+        res = _run(log, t, obs2)
+    assert res.attitudes_rejected + res.fixes_rejected >= 1
+    err = _horizontal_error_m(log, res.smoothed)
+    err_clean = _horizontal_error_m(log, clean.smoothed)
+    assert np.max(np.abs(err - err_clean)) < 200.0
+
+
+def test_no_solvable_frame_is_a_clear_error(flight):
+    from starfusion.errors import InputError
+
+    log, t, obs = flight
+    with pytest.raises(InputError, match="no frame of the flight could be solved"):
+        _run(log, t, [None] * len(obs), smooth=False)
+
+
+def test_config_validation():
+    from starfusion.errors import InputError
+
+    with pytest.raises(InputError, match="coupling"):
+        FusionConfig(coupling="sideways")
+    with pytest.raises(InputError, match="vehicle_accel_sigma"):
+        FusionConfig(vehicle_accel_sigma_m_s2=-1.0)
+    assert math.isfinite(FusionConfig().huber_k)
+    assert isinstance(FrameObservation(0, np.eye(3), np.eye(3)).exposure_s, float)

@@ -1,0 +1,59 @@
+"""`starfusion smooth` / `run` / `evaluate` on a rendered flight (frames solved by the real solver)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from starfusion.cli import main
+from starfusion.flightlog import read_flight_log
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fusion_cli")
+    path = d / "flight.mcap"
+    rc = main(["simulate", "-o", str(path), "--profile", "small_drone", "--duration-s", "20", "--binning", "2",
+               "--seed", "41", "--workers", "2"])
+    assert rc == 0
+    return d, path
+
+
+def test_smooth_writes_both_estimators_with_covariances(rendered, capsys):
+    d, path = rendered
+    out = d / "smoothed.mcap"
+    assert main(["smooth", str(path), "-o", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "online" in text and "smoothed" in text and "frames used" in text
+    log = read_flight_log(out)
+    assert set(log.trajectories) == {"online", "smoothed"}
+    sm = log.trajectories["smoothed"]
+    assert len(sm) >= 15 and np.all(np.isfinite(sm.covariance_m2))
+    assert np.all(np.linalg.eigvalsh(sm.covariance_m2[:, :2, :2]) > 0)
+    assert main(["evaluate", str(out), "--truth", str(path), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["trajectory_smoothed"]["matched"] == len(sm)
+    # 20 s of a drone with a 1 mg bias and a 0.1 deg mount: kilometres, as the single fixes
+    assert summary["trajectory_smoothed"]["horizontal_m"]["rms_m"] < 50_000
+
+
+def test_run_online_with_fixed_lag_and_gnss_start(rendered, capsys):
+    d, path = rendered
+    out = d / "online.mcap"
+    assert main(["run", str(path), "-o", str(out), "--fixed-lag-s", "10", "--start-from-gnss"]) == 0
+    log = read_flight_log(out)
+    assert set(log.trajectories) == {"online"}
+    assert main(["evaluate", str(out), "--truth", str(path), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    # started from GNSS (10 m) and 20 s of stars + IMU: stays within a few hundred metres
+    assert summary["trajectory_online"]["horizontal_m"]["max_m"] < 500
+
+
+def test_smooth_refuses_a_log_without_frames(tmp_path, capsys):
+    path = tmp_path / "noframes.mcap"
+    assert main(["simulate", "-o", str(path), "--duration-s", "5", "--frame-rate-hz", "0"]) == 0
+    assert main(["smooth", str(path), "-o", str(tmp_path / "x.mcap")]) == 2
+    err = capsys.readouterr().err
+    assert "no /star_camera/image frames" in err

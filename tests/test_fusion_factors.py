@@ -1,0 +1,169 @@
+"""The graph's custom factors: analytic Jacobians against numerical ones, and the Earth-fixed IMU physics."""
+
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import B, G, M, V, X, Z
+
+from starfusion import earth
+from starfusion.fusion import factors
+from starfusion.fusion.estimator import ImuNoise, _ImuCursor, _imu_params, predict_state
+
+
+def _numeric_jacobians(factor, values: gtsam.Values, keys, eps=1e-6):
+    base = factor.unwhitenedError(values)
+    out = []
+    for key in keys:
+        if values.exists(key):
+            v = values
+            dim = {gtsam.Pose3: 6, gtsam.Rot3: 3}
+            try:
+                x = v.atPose3(key)
+                d = 6
+            except RuntimeError:
+                try:
+                    x = v.atRot3(key)
+                    d = 3
+                except RuntimeError:
+                    x = np.asarray(v.atVector(key))
+                    d = len(x)
+            del dim
+            J = np.zeros((len(base), d))
+            for i in range(d):
+                delta = np.zeros(d)
+                delta[i] = eps
+                vv = gtsam.Values(values)
+                if isinstance(x, np.ndarray):
+                    vv.update(key, x + delta)
+                else:
+                    vv.update(key, x.retract(delta))
+                J[:, i] = (factor.unwhitenedError(vv) - base) / eps
+            out.append(J)
+    return out
+
+
+def _analytic(factor, values):
+    lin = factor.linearize(values)
+    A, b = lin.jacobian()
+    # undo the whitening of an isotropic/diagonal model: compare up to the row scaling
+    return A
+
+
+@pytest.fixture
+def pose():
+    rng = np.random.default_rng(3)
+    p = earth.ecef_from_geodetic(47.3, 8.5, 1200.0)
+    return gtsam.Pose3(gtsam.Rot3.Expmap(rng.standard_normal(3)), p)
+
+
+def test_gravity_link_jacobian_matches_numerical(pose):
+    vals = gtsam.Values()
+    vals.insert(X(0), pose)
+    g = earth.normal_gravitation_ecef_m_s2(np.asarray(pose.translation()))
+    vals.insert(G(0), g + 1e-4)
+    f = factors.gravity_link(X(0), G(0), 1.0)
+    Jn = _numeric_jacobians(f, vals, [X(0), G(0)], eps=1.0)  # metres: the gradient is ~1.5e-6 /s^2
+    A = _analytic(f, vals)
+    # point-mass gradient vs the exact field (J2): within 3 % of the 1.5e-6 /s^2 scale
+    np.testing.assert_allclose(A[:, :6], Jn[0], atol=5e-8)
+    np.testing.assert_allclose(A[:, 6:], Jn[1], atol=1e-9)
+    # the residual is the exact WGS84 normal gravitation
+    np.testing.assert_allclose(f.unwhitenedError(vals), 1e-4, atol=1e-12)
+
+
+def test_camera_attitude_jacobian_matches_numerical(pose):
+    rng = np.random.default_rng(4)
+    R_bc0 = gtsam.Rot3.Expmap(rng.standard_normal(3)).matrix()
+    Mr = gtsam.Rot3.Expmap(np.radians([0.1, -0.05, 0.2]))
+    meas = pose.rotation().matrix() @ R_bc0 @ Mr.matrix() @ gtsam.Rot3.Expmap([1e-3, -2e-3, 5e-4]).matrix()
+    f = factors.camera_attitude(X(0), M(0), meas, R_bc0, gtsam.noiseModel.Isotropic.Sigma(3, 1.0))
+    vals = gtsam.Values()
+    vals.insert(X(0), pose)
+    vals.insert(M(0), Mr)
+    Jn = _numeric_jacobians(f, vals, [X(0), M(0)])
+    A = _analytic(f, vals)
+    np.testing.assert_allclose(A[:, :6], Jn[0], atol=1e-5)
+    np.testing.assert_allclose(A[:, 6:], Jn[1], atol=1e-5)
+    # residual: the measurement's perturbation, seen from the camera
+    np.testing.assert_allclose(f.unwhitenedError(vals), -np.array([1e-3, -2e-3, 5e-4]), atol=1e-8)
+
+
+def test_baro_height_jacobian_and_value(pose):
+    vals = gtsam.Values()
+    vals.insert(X(0), pose)
+    vals.insert(Z(0), np.array([12.0]))
+    f = factors.baro_height(X(0), Z(0), 1212.0, 1.0)
+    np.testing.assert_allclose(f.unwhitenedError(vals), [0.0], atol=1e-6)  # 1200 m + 12 m offset = 1212 m
+    Jn = _numeric_jacobians(f, vals, [X(0), Z(0)], eps=1e-3)
+    A = _analytic(f, vals)
+    np.testing.assert_allclose(A[:, :6], Jn[0], atol=1e-5)  # finite-difference error at 1 mm steps
+    np.testing.assert_allclose(A[:, 6:], Jn[1], atol=1e-9)
+
+
+def _coast(truth, imu, n_s: int, position_dependent: bool) -> float:
+    """Dead-reckon n_s seconds through the graph's IMU factors from the true state; horizontal error (m)."""
+    params = _imu_params(ImuNoise.from_grade("navigation"))
+    t0 = int(truth.t_ns[0])
+    R0 = truth.ecef_R_body[0]
+    pose = gtsam.Pose3(gtsam.Rot3(R0), truth.position_ecef_m[0])
+    v = truth.velocity_ecef_m_s[0].copy()
+    bias = gtsam.imuBias.ConstantBias()
+    g_fixed = earth.normal_gravitation_ecef_m_s2(truth.position_ecef_m[0])
+    cursor = _ImuCursor(imu.t_ns, imu.accel_body_m_s2, imu.gyro_body_rad_s, 0.05, print)
+    for k in range(n_s):
+        pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
+        cursor.integrate(pim, t0 + k * 1_000_000_000, t0 + (k + 1) * 1_000_000_000)
+        p = np.asarray(pose.translation())
+        g = earth.normal_gravitation_ecef_m_s2(p) if position_dependent else g_fixed
+        # what the graph's IMU factor says between the states, solved forward (its residual is zero there)
+        pose, v = predict_state(pim, pose, v, bias, g)
+    j = np.searchsorted(truth.t_ns, t0 + n_s * 1_000_000_000)
+    lat_t, lon_t, _ = earth.geodetic_from_ecef(truth.position_ecef_m[j])
+    lat, lon, _ = earth.geodetic_from_ecef(np.asarray(pose.translation()))
+    n, e = earth.north_east_error_m(lat_t, lon_t, lat, lon)
+    return float(np.hypot(n, e))
+
+
+def test_earth_fixed_imu_factor_physics(tmp_path):
+    """Noise-free IMU through the graph's IMU factors in ECEF: metres over 5 minutes with position-dependent
+    gravity (and the factor's Coriolis/centrifugal terms); a constant-gravity frame drifts kilometres."""
+    from starfusion.flightlog import read_flight_log
+    from starfusion.sim.simulate import SimulationConfig, simulate_flight
+
+    path = tmp_path / "ideal.mcap"
+    simulate_flight(SimulationConfig(profile="fixed_wing", duration_s=310, frame_rate_hz=0, imu_grade="ideal",
+                                     truth_rate_hz=100, baro_rate_hz=0, seed=8), path, progress=None)
+    log = read_flight_log(path)
+    err_dep = _coast(log.truth, log.imu, 300, True)
+    err_const = _coast(log.truth, log.imu, 300, False)
+    assert err_dep < 5.0, err_dep  # measured 0.4 m
+    # constant gravity: its direction is wrong by (distance / R) -> g v t^3 / (6 R) ~ 100-300 m in 5 minutes
+    assert err_const > 50.0 and err_const > 20 * max(err_dep, 1.0), (err_dep, err_const)
+
+
+def test_gravity_vector_factor_applies_centrifugal_and_coriolis():
+    """A body at rest on the rotating Earth: zero residual with G = gravitation (not gravity)."""
+    params = _imu_params(ImuNoise.from_grade("tactical"))
+    p = earth.ecef_from_geodetic(47.0, 8.0, 500.0)
+    R = earth.ecef_R_ned(47.0, 8.0)  # body = NED axes, at rest
+    g = earth.normal_gravity_ecef_m_s2(p)
+    f_body = R.T @ (-g)
+    w_body = R.T @ earth.EARTH_RATE_ECEF_RAD_S
+    pim = gtsam.PreintegratedCombinedMeasurements(params, gtsam.imuBias.ConstantBias())
+    for _ in range(100):
+        pim.integrateMeasurement(f_body, w_body, 0.01)
+    fac = gtsam.CombinedImuFactorWithGravityVector(X(0), V(0), X(1), V(1), B(0), B(1), G(0), pim)
+    vals = gtsam.Values()
+    pose = gtsam.Pose3(gtsam.Rot3(R), p)
+    for k in (0, 1):
+        vals.insert(X(k), pose)
+        vals.insert(V(k), np.zeros(3))
+        vals.insert(B(k), gtsam.imuBias.ConstantBias())
+    vals.insert(G(0), earth.normal_gravitation_ecef_m_s2(p))
+    r = fac.unwhitenedError(vals)
+    assert np.max(np.abs(r[3:9])) < 5e-5  # m, m/s over 1 s (second-order terms of the Earth's rotation)
+    assert math.isfinite(float(fac.error(vals)))

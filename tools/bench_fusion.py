@@ -1,0 +1,323 @@
+"""Fusion benchmark: star-inertial GTSAM estimates of simulated flights against their truth.
+
+    .venv/bin/python tools/bench_fusion.py            # all scenarios (~15 min on 2 cores)
+    .venv/bin/python tools/bench_fusion.py --quick    # 10-minute flights only (~2 min)
+
+Flights are simulated with seeds not used while tuning (tuning: 101, 8).
+Long flights use modelled plate solutions (starfusion.fusion.plate_model):
+rendering and solving full frames runs at ~2x real time here. The model's
+noise and refusals are checked against rendered, solved frames of a flight in
+the same run (section "plate model vs rendered frames"), and the same flight
+goes through `starfusion smooth`'s frame path.
+
+Printed beside each estimate: single-frame fixes (vertical from the
+accelerometer alone, the same plate solutions) and IMU-only dead reckoning
+from the true initial state (its best case).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from starfusion import earth  # noqa: E402
+from starfusion.flightlog import read_flight_log  # noqa: E402
+from starfusion.fusion import FrameObservation, FusionConfig, run_fusion  # noqa: E402
+from starfusion.fusion.flightlog_fusion import baro_heights  # noqa: E402
+from starfusion.fusion.plate_model import PlateModel, modelled_observations  # noqa: E402
+from starfusion.sim.imu import NOMINAL_BODY_R_CAM  # noqa: E402
+from starfusion.sim.simulate import SimulationConfig, simulate_flight  # noqa: E402
+
+NS = 1_000_000_000
+
+
+def simulate(tmp: Path, name: str, **kw) -> object:
+    path = tmp / f"{name}.mcap"
+    cfg = SimulationConfig(**{"profile": "fixed_wing", "frame_rate_hz": 0, "truth_rate_hz": 50, **kw})
+    simulate_flight(cfg, path, progress=None)
+    return read_flight_log(path)
+
+
+def frame_schedule(log, rng, gaps=()) -> tuple[np.ndarray, np.ndarray]:
+    """True mid-exposure times every second (as the simulator's camera) and their stamps (1 ms jitter)."""
+    t0, t1 = int(log.imu.t_ns[0]), int(log.imu.t_ns[-1])
+    t_true = np.arange(t0 + NS // 2, t1 - NS // 2, NS, dtype=np.int64)
+    stamps = t_true + np.round(rng.standard_normal(len(t_true)) * 1e6).astype(np.int64)
+    return t_true, stamps
+
+
+def observations(log, rng, gaps=()):
+    t_true, stamps = frame_schedule(log, rng)
+    t0 = int(log.imu.t_ns[0])
+
+    def clouded(t):
+        s = (t - t0) / NS
+        return any(a <= s < a + d for a, d in gaps)
+
+    obs = modelled_observations(log, t_true, rng, PlateModel(), clouded)
+    obs = [None if o is None else FrameObservation(int(s), o.ecef_R_cam, o.attitude_cov_cam_rad2, o.exposure_s,
+                                                   o.stars_matched) for o, s in zip(obs, stamps)]
+    return stamps, obs
+
+
+def truth_at(log, t_ns):
+    tr = log.truth
+    i = np.clip(np.searchsorted(tr.t_ns, t_ns), 1, len(tr.t_ns) - 1)
+    w = ((t_ns - tr.t_ns[i - 1]) / (tr.t_ns[i] - tr.t_ns[i - 1]))[:, None]
+    return tr.position_ecef_m[i - 1] * (1 - w) + tr.position_ecef_m[i] * w, i
+
+
+def horizontal_errors(log, t_ns, p_ecef, cov_ecef=None):
+    pt, _ = truth_at(log, t_ns)
+    lat_t, lon_t, h_t = earth.geodetic_from_ecef(pt)
+    lat, lon, h = earth.geodetic_from_ecef(p_ecef)
+    n, e = earth.north_east_error_m(lat_t, lon_t, lat, lon)
+    nees = None
+    if cov_ecef is not None:
+        E = np.array([earth.ecef_R_enu(a, b) for a, b in zip(lat, lon)])
+        ce = np.einsum("nji,njk,nkl->nil", E, cov_ecef, E)[:, :2, :2]
+        d = np.stack((e, n), -1)
+        nees = np.einsum("ni,ni->n", d, np.linalg.solve(ce, d[..., None])[..., 0])
+    return np.hypot(n, e), h - h_t, nees
+
+
+def single_frame_fixes(log, stamps, obs):
+    """The baseline: each frame's zenith with the raw accelerometer vertical (no fusion)."""
+    from starfusion.fusion.flightlog_fusion import single_frame_fixes as fixes
+
+    return fixes(log.imu, stamps, obs, NOMINAL_BODY_R_CAM)
+
+
+def dead_reckoning(log, t_start_ns, t_end_ns, p0=None, v0=None, R0=None):
+    """IMU-only strapdown (starfusion.strapdown) from the true state at t_start (or the one given)."""
+    from starfusion.strapdown import NavState, integrate_strapdown
+
+    imu = log.imu
+    lo, hi = np.searchsorted(imu.t_ns, [t_start_ns, t_end_ns])
+    tr = log.truth
+    j = int(np.searchsorted(tr.t_ns, imu.t_ns[lo]))
+    t_s = (imu.t_ns[lo:hi] - imu.t_ns[lo]) / NS
+    init = NavState(t_s=0.0, position_ecef_m=tr.position_ecef_m[j] if p0 is None else p0,
+                    velocity_ecef_m_s=tr.velocity_ecef_m_s[j] if v0 is None else v0,
+                    ecef_R_body=tr.ecef_R_body[j] if R0 is None else R0)
+    states = integrate_strapdown(t_s, imu.accel_body_m_s2[lo:hi], imu.gyro_body_rad_s[lo:hi], init)
+    return imu.t_ns[lo:hi], states.position_ecef_m
+
+
+def rms(x):
+    x = np.asarray(x)
+    x = x[np.isfinite(x)]
+    return float(np.sqrt(np.mean(x**2))) if len(x) else float("nan")
+
+
+def fuse(log, stamps, obs, cfg, smooth=True, from_gnss=False):
+    from starfusion.fusion.flightlog_fusion import known_start_from_gnss
+
+    baro = baro_heights(log)
+    known = known_start_from_gnss(log) if from_gnss else None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return run_fusion(log.imu, stamps, lambda i, up: obs[i], NOMINAL_BODY_R_CAM, cfg, baro=baro, smooth=smooth,
+                          known_start=known)
+
+
+def report_fusion(label, log, res, t_from_s=0.0):
+    t0 = int(log.imu.t_ns[0])
+    rows = {}
+    for traj in (res.online, res.smoothed):
+        if traj is None:
+            continue
+        hz, up, nees = horizontal_errors(log, traj.t_ns, traj.position_ecef_m, traj.cov_position_ecef_m2)
+        keep = (traj.t_ns - t0) / NS >= t_from_s
+        rows[traj.estimator] = (rms(hz[keep]), float(np.median(hz[keep])), float(np.percentile(hz[keep], 95)),
+                                float(hz[keep].max()), rms(up[keep]), float(np.mean(nees[keep])))
+        r = rows[traj.estimator]
+        print(f"  {label:34s} {traj.estimator:9s} horizontal RMS {r[0]:8.0f} m  median {r[1]:7.0f}  95th {r[2]:7.0f}  "
+              f"max {r[3]:7.0f} | vertical RMS {r[4]:6.1f} m | mean NEES {r[5]:5.2f}")
+    return rows
+
+
+def scenario_30min(tmp, grade, seed, minutes, args):
+    print(f"\n== {minutes}-minute fixed-wing flight, 1 Hz frames, {grade} IMU (seed {seed}) ==")
+    log = simulate(tmp, f"fw_{grade}_{seed}", duration_s=minutes * 60.0, imu_grade=grade, seed=seed)
+    rng = np.random.default_rng(seed)
+    stamps, obs = observations(log, rng)
+    print(f"  frames: {len(obs)}, solved (model): {sum(o is not None for o in obs)}")
+    t = time.perf_counter()
+    res = fuse(log, stamps, obs, FusionConfig(imu_grade=grade))
+    wall = time.perf_counter() - t
+    rows = report_fusion("stars+IMU+baro (tight)", log, res)
+    est_rt = minutes * 60.0 / max(res.timing_s["estimate_s"], 1e-9)
+    print(f"  online estimator {res.timing_s['estimate_s']:.1f} s for {minutes * 60:.0f} s of flight = "
+          f"{est_rt:.0f}x real time (aim >= 20x); batch smoothing {res.timing_s['smooth_s']:.1f} s; wall {wall:.0f} s")
+    tf, pf = single_frame_fixes(log, stamps, obs)
+    hz, _, _ = horizontal_errors(log, tf, pf)
+    print(f"  {'single-frame fixes (accel vertical)':34s} {'baseline':9s} horizontal RMS {rms(hz):8.0f} m  median {np.median(hz):7.0f}")
+    td, pd = dead_reckoning(log, int(log.imu.t_ns[0]), int(log.imu.t_ns[-1]))
+    hz, _, _ = horizontal_errors(log, td[::100], pd[::100])
+    print(f"  {'IMU-only dead reckoning (true start)':34s} {'baseline':9s} horizontal RMS {rms(hz):8.0f} m  final {hz[-1]:7.0f}")
+    r = fuse(log, stamps, obs, FusionConfig(imu_grade=grade), from_gnss=True)
+    report_fusion("same, started from GNSS (then denied)", log, r)
+    if args.ablation:
+        for label, cfg in [("loose (fix factors only)", FusionConfig(imu_grade=grade, coupling="loose")),
+                           ("tight, no fix factors", FusionConfig(imu_grade=grade, use_fixes=False))]:
+            r = fuse(log, stamps, obs, cfg)
+            report_fusion(label, log, r)
+    mis = np.degrees(res.mount_misalignment_rad) * 3600
+    true_mis = np.degrees(np.asarray(log.truth.metadata["camera_misalignment_cam_rad"])) * 3600
+    print(f"  camera mount misalignment estimate {np.round(mis, 0)}\" vs truth {np.round(true_mis, 0)}\"")
+    return rows, res, log
+
+
+def bias_report(log, res):
+    tr = log.truth
+    traj = res.smoothed
+    j = np.clip(np.searchsorted(tr.t_ns, traj.t_ns), 0, len(tr.t_ns) - 1)
+    err = (traj.accel_bias_m_s2 - tr.accel_bias_m_s2[j]) / 9.80665e-6
+    n = len(err)
+    for name, sl in (("first 10 min", slice(0, min(n, 600))), ("last half", slice(n // 2, n))):
+        e = err[sl]
+        print(f"  accel bias error (smoothed, {name}): RMS per body axis x/y/z "
+              f"{rms(e[:, 0]):.0f} / {rms(e[:, 1]):.0f} / {rms(e[:, 2]):.0f} ug")
+    b0 = tr.accel_bias_m_s2[0] / 9.80665e-6
+    print(f"  true turn-on accel bias {np.round(b0, 0)} ug; estimate at the end {np.round(traj.accel_bias_m_s2[-1] / 9.80665e-6, 0)} ug "
+          f"(truth at the end {np.round(tr.accel_bias_m_s2[-1] / 9.80665e-6, 0)} ug; the estimate also carries "
+          "axis misalignment x 1 g, which the simulator keeps out of its 'bias')")
+
+
+def scenario_long(tmp, seed, hours, args):
+    print(f"\n== {hours:g}-hour fixed-wing flight, tactical IMU, 1 mg turn-on accel bias (seed {seed}) ==")
+    log = simulate(tmp, f"fw_long_{seed}", duration_s=hours * 3600.0, imu_grade="tactical", seed=seed)
+    rng = np.random.default_rng(seed)
+    stamps, obs = observations(log, rng)
+    res = fuse(log, stamps, obs, FusionConfig(imu_grade="tactical"))
+    report_fusion("stars+IMU+baro (tight)", log, res)
+    t0 = int(log.imu.t_ns[0])
+    for traj in (res.online, res.smoothed):
+        hz, _, _ = horizontal_errors(log, traj.t_ns, traj.position_ecef_m)
+        tm = (traj.t_ns - t0) / NS / 60.0
+        blocks = [rms(hz[(tm >= a) & (tm < a + 20)]) for a in range(0, int(hours * 60), 20)]
+        late = tm >= 30
+        slope = np.polyfit(tm[late], hz[late], 1)[0] * 60 if late.sum() > 10 else float("nan")
+        print(f"  {traj.estimator:9s} RMS per 20-min block: {' '.join(f'{b:.0f}' for b in blocks)} m; "
+              f"trend after 30 min {slope:+.0f} m/h")
+    bias_report(log, res)
+    hrs = hours * 3600.0
+    print(f"  online {res.timing_s['estimate_s']:.0f} s ({hrs / res.timing_s['estimate_s']:.0f}x real time); "
+          f"batch smoothing of {hours:g} h: {res.timing_s['smooth_s']:.0f} s (aim: 1 h in <= 120 s)")
+
+
+def scenario_cloud(tmp, seed, args):
+    gap_start, gap_len = 12 * 60.0, 10 * 60.0
+    print(f"\n== 30-minute flight with a 10-minute cloud gap at {gap_start / 60:.0f} min, tactical IMU (seed {seed}) ==")
+    log = simulate(tmp, f"fw_cloud_{seed}", duration_s=1800.0, imu_grade="tactical", seed=seed)
+    rng = np.random.default_rng(seed)
+    stamps, obs = observations(log, rng, gaps=((gap_start, gap_len),))
+    res = fuse(log, stamps, obs, FusionConfig(imu_grade="tactical"))
+    t0 = int(log.imu.t_ns[0])
+    for traj in (res.online, res.smoothed):
+        hz, _, _ = horizontal_errors(log, traj.t_ns, traj.position_ecef_m)
+        tm = (traj.t_ns - t0) / NS
+        before = rms(hz[(tm > gap_start - 120) & (tm < gap_start)])
+        in_gap = (tm >= gap_start) & (tm < gap_start + gap_len)
+        growth = hz[in_gap][-1] - hz[in_gap][0]
+        after = tm >= gap_start + gap_len
+        level = max(2 * before, before + 100)
+        back = tm[after][hz[after] < level]
+        reconv = (back[0] - gap_start - gap_len) if len(back) else float("nan")
+        print(f"  {traj.estimator:9s} before the gap {before:.0f} m RMS; error growth over the gap {growth:+.0f} m "
+              f"(max in gap {hz[in_gap].max():.0f} m); back under {level:.0f} m {reconv:.0f} s after stars return")
+    # IMU-only from the online estimate at the gap start (what coasting alone would do)
+    on = res.online
+    k = int(np.searchsorted((on.t_ns - t0) / NS, gap_start))
+    td, pd = dead_reckoning(log, int(on.t_ns[k]), int(on.t_ns[k]) + int(gap_len * NS), on.position_ecef_m[k],
+                            on.velocity_ecef_m_s[k], on.ecef_R_body[k])
+    hz, _, _ = horizontal_errors(log, td[::100], pd[::100])
+    print(f"  IMU-only from the online state at the gap start: growth over the gap {hz[-1] - hz[0]:+.0f} m")
+
+
+def scenario_rendered(tmp, seed, args):
+    """Rendered, solved frames vs the plate model on the same flight; and the CLI's frame path."""
+    from starfusion.fusion.flightlog_fusion import fuse_flight_log
+    from starfusion.fusion.plate_model import _slerp_R
+
+    secs = args.render_seconds
+    print(f"\n== plate model vs rendered frames: {secs:.0f} s fixed-wing, full-resolution frames (seed {seed}) ==")
+    path = tmp / "rendered.mcap"
+    t = time.perf_counter()
+    simulate_flight(SimulationConfig(profile="fixed_wing", duration_s=secs, imu_grade="tactical", seed=seed,
+                                     truth_rate_hz=50, workers=2), path, progress=None)
+    print(f"  simulated with frames in {time.perf_counter() - t:.0f} s")
+    log = read_flight_log(path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res, fixes = fuse_flight_log(log, FusionConfig(imu_grade="tactical"))
+    true_t = np.asarray(log.truth.metadata["frame_true_t_ns"], dtype=np.int64)
+    R_b = _slerp_R(true_t, log.truth.t_ns, log.truth.ecef_quat_wxyz_body)
+    bRc = np.asarray(log.truth.metadata["body_R_cam"])
+    errs, rates_ok, rates_bad = [], [], []
+    imu = log.imu
+    for f, Rb, t_ns in zip(fixes, R_b, true_t):
+        lo, hi = np.searchsorted(imu.t_ns, [t_ns - NS // 4, t_ns + NS // 4])
+        rate = math.degrees(np.linalg.norm(imu.gyro_body_rad_s[lo:hi].mean(axis=0)))
+        if f is not None and f.ok:
+            from starfusion.strapdown import so3_log
+
+            errs.append(so3_log((Rb @ bRc).T @ f.ecef_R_cam) * 206264.8)
+            rates_ok.append(rate)
+        else:
+            rates_bad.append(rate)
+    errs = np.array(errs)
+    print(f"  rendered: {len(errs)}/{len(fixes)} solved; attitude error RMS per camera axis x/y/z "
+          f"{rms(errs[:, 0]):.2f} / {rms(errs[:, 1]):.2f} / {rms(errs[:, 2]):.2f}\" (model {PlateModel().sigma_cam_arcsec})")
+    if rates_bad:
+        print(f"  refused frames' body rate: min {min(rates_bad):.1f} deg/s, median {np.median(rates_bad):.1f}; solved up to "
+              f"{max(rates_ok):.1f} deg/s (model refuses above {PlateModel().max_rate_deg_s} deg/s)")
+    rng = np.random.default_rng(seed)
+    obs = modelled_observations(log, true_t, rng)
+    print(f"  model: {sum(o is not None for o in obs)}/{len(obs)} solved")
+    report_fusion("rendered frames -> fusion", log, res)
+    stamps = np.asarray(log.frame_times_ns)
+    obs = [None if o is None else FrameObservation(int(s), o.ecef_R_cam, o.attitude_cov_cam_rad2, 0.5, 100)
+           for o, s in zip(obs, stamps)]
+    res2 = fuse(log, stamps, obs, FusionConfig(imu_grade="tactical"))
+    report_fusion("plate model -> fusion", log, res2)
+    print(f"  frame path: plate solving {res.timing_s['solve_s']:.1f} s for {len(fixes)} frames "
+          f"({1e3 * res.timing_s['solve_s'] / len(fixes):.0f} ms/frame, measured separately from the estimator)")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="10-minute flights, no 2-hour flight")
+    ap.add_argument("--ablation", action="store_true", help="also loose coupling and no-fix runs")
+    ap.add_argument("--render-seconds", type=float, default=120.0)
+    ap.add_argument("--skip-render", action="store_true")
+    ap.add_argument("--only-consumer", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    with tempfile.TemporaryDirectory(prefix="bench_fusion_") as d:
+        tmp = Path(d)
+        minutes = 10 if args.quick else 30
+        if not args.only_consumer:
+            scenario_30min(tmp, "tactical", 2101, minutes, args)
+        scenario_30min(tmp, "consumer_mems", 2102, minutes, args)
+        if not args.quick:
+            scenario_long(tmp, 2103, 2.0, args)
+            scenario_cloud(tmp, 2104, args)
+        if not args.skip_render:
+            scenario_rendered(tmp, 2105, args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
