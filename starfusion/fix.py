@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, TYPE_CHECKING
 
@@ -125,6 +125,8 @@ class ZenithFix:
     # the camera frame (rad^2): what the fusion's attitude factors use.
     ecef_R_cam: np.ndarray | None = field(default=None, repr=False)
     attitude_cov_cam_rad2: np.ndarray | None = field(default=None, repr=False)
+    # the frame's detected stars (also for refused frames that had any): star-flow factors use them
+    stars: StarList | None = field(default=None, repr=False)
 
     @property
     def ok(self) -> bool:
@@ -405,12 +407,13 @@ def zenith_fix(
     stars = detect_stars(loaded.pixels, saturation_adu=loaded.saturation_adu)
     quality = assess_frame(stars, saturation_adu=loaded.saturation_adu, min_good_stars=options.min_stars_matched)
     if not quality.usable:
-        return _refused(quality.reason, t_utc_ns, t0, stars_detected=len(stars))
+        return _refused(quality.reason, t_utc_ns, t0, stars_detected=len(stars), stars=stars)
     solver = default_solver() if solver is None else solver
     plate = solver.solve(stars, camera, t_utc_ns)
-    return fix_from_plate(
+    fix = fix_from_plate(
         plate, stars, t_utc_ns, camera, up_cam=up, sigma_up_arcsec=sigma_up_arcsec, height_m=height_m, options=options, t0=t0
     )
+    return replace(fix, stars=stars)
 
 
 _DEFAULT_SOLVERS: dict[str, PlateSolver] = {}

@@ -195,6 +195,15 @@ def bias_report(log, res):
           "axis misalignment x 1 g, which the simulator keeps out of its 'bias')")
 
 
+def _gyro_bias_report(log, res, label):
+    tr = log.truth
+    traj = res.smoothed
+    j = np.clip(np.searchsorted(tr.t_ns, traj.t_ns), 0, len(tr.t_ns) - 1)
+    err = np.degrees(traj.gyro_bias_rad_s - tr.gyro_bias_rad_s[j]) * 3600
+    print(f"  gyro bias error (smoothed, {label}): RMS x/y/z {rms(err[:, 0]):.2f} / {rms(err[:, 1]):.2f} / "
+          f"{rms(err[:, 2]):.2f} deg/h")
+
+
 def scenario_long(tmp, seed, hours, args):
     print(f"\n== {hours:g}-hour fixed-wing flight, tactical IMU, 1 mg turn-on accel bias (seed {seed}) ==")
     log = simulate(tmp, f"fw_long_{seed}", duration_s=hours * 3600.0, imu_grade="tactical", seed=seed)
@@ -265,14 +274,15 @@ def scenario_rendered(tmp, seed, args):
     true_t = np.asarray(log.truth.metadata["frame_true_t_ns"], dtype=np.int64)
     R_b = _slerp_R(true_t, log.truth.t_ns, log.truth.ecef_quat_wxyz_body)
     bRc = np.asarray(log.truth.metadata["body_R_cam"])
+    from starfusion.strapdown import so3_log
+
     errs, rates_ok, rates_bad = [], [], []
     imu = log.imu
     for f, Rb, t_ns in zip(fixes, R_b, true_t):
-        lo, hi = np.searchsorted(imu.t_ns, [t_ns - NS // 4, t_ns + NS // 4])
-        rate = math.degrees(np.linalg.norm(imu.gyro_body_rad_s[lo:hi].mean(axis=0)))
+        lo = int(np.searchsorted(imu.t_ns, int(t_ns) - NS // 4))
+        hi = int(np.searchsorted(imu.t_ns, int(t_ns) + NS // 4))
+        rate = math.degrees(float(np.linalg.norm(imu.gyro_body_rad_s[lo:max(hi, lo + 1)].mean(axis=0))))
         if f is not None and f.ok:
-            from starfusion.strapdown import so3_log
-
             errs.append(so3_log((Rb @ bRc).T @ f.ecef_R_cam) * 206264.8)
             rates_ok.append(rate)
         else:
@@ -287,6 +297,19 @@ def scenario_rendered(tmp, seed, args):
     obs = modelled_observations(log, true_t, rng)
     print(f"  model: {sum(o is not None for o in obs)}/{len(obs)} solved")
     report_fusion("rendered frames -> fusion", log, res)
+    print(f"  star-flow factors: {res.flows_used} (relative rotation between consecutive frames)")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res_nf, _ = fuse_flight_log(log, FusionConfig(imu_grade="tactical", use_star_flow=False))
+    report_fusion("rendered, without star flow", log, res_nf)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res_g, _ = fuse_flight_log(log, FusionConfig(imu_grade="tactical"), start_from_gnss=True)
+        res_gn, _ = fuse_flight_log(log, FusionConfig(imu_grade="tactical", use_star_flow=False), start_from_gnss=True)
+    report_fusion("rendered, GNSS start", log, res_g)
+    report_fusion("rendered, GNSS start, no star flow", log, res_gn)
+    _gyro_bias_report(log, res_g, "with star flow")
+    _gyro_bias_report(log, res_gn, "without star flow")
     stamps = np.asarray(log.frame_times_ns)
     obs = [None if o is None else FrameObservation(int(s), o.ecef_R_cam, o.attitude_cov_cam_rad2, 0.5, 100)
            for o, s in zip(obs, stamps)]
@@ -303,18 +326,22 @@ def main(argv=None) -> int:
     ap.add_argument("--render-seconds", type=float, default=120.0)
     ap.add_argument("--skip-render", action="store_true")
     ap.add_argument("--only-consumer", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--only-rendered", action="store_true", help="only the rendered-frame section")
+    ap.add_argument("--only-long", action="store_true", help="only the 2-hour and cloud-gap flights")
     args = ap.parse_args(argv)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     with tempfile.TemporaryDirectory(prefix="bench_fusion_") as d:
         tmp = Path(d)
         minutes = 10 if args.quick else 30
-        if not args.only_consumer:
+        short = not (args.only_rendered or args.only_long)
+        if short and not args.only_consumer:
             scenario_30min(tmp, "tactical", 2101, minutes, args)
-        scenario_30min(tmp, "consumer_mems", 2102, minutes, args)
-        if not args.quick:
+        if short:
+            scenario_30min(tmp, "consumer_mems", 2102, minutes, args)
+        if not args.quick and not args.only_rendered:
             scenario_long(tmp, 2103, 2.0, args)
             scenario_cloud(tmp, 2104, args)
-        if not args.skip_render:
+        if (not args.skip_render and not args.only_long) or args.only_rendered:
             scenario_rendered(tmp, 2105, args)
     return 0
 

@@ -50,6 +50,7 @@ NS = 1_000_000_000
 # global variables: a variable tied to every keyframe makes each iSAM2 update
 # O(n), a chain keeps it O(1).
 COUPLINGS = ("tight", "loose")
+STAR_FLOW_FLOOR_ARCSEC = (1.5, 1.5, 8.0)  # camera x, y, boresight
 
 
 class FusionWarning(UserWarning):
@@ -124,6 +125,7 @@ class FusionConfig:
     imu_grade: str = "tactical"
     coupling: str = "tight"  # "tight": attitude + fix factors; "loose": fix factors only
     use_fixes: bool = True
+    use_star_flow: bool = True  # relative rotation between consecutive frames from their stars
     vehicle_accel_sigma_m_s2: float = 0.005  # smooth cruise; raise it for turbulence
     keyframe_interval_s: float = 1.0
     gravity_sigma_m_s2: float = 2e-4  # normal field vs the real one: anomalies, deflection ~5"
@@ -187,6 +189,7 @@ class FusionResult:
     frames_used: int = 0
     fixes_rejected: int = 0
     attitudes_rejected: int = 0
+    flows_used: int = 0
 
 
 FrameSource = Callable[[int, np.ndarray | None], FrameObservation | None]
@@ -369,6 +372,8 @@ class StarInertialEstimator:
         self.attitudes_rejected = 0
         self.current: dict | None = None
         self.lm_iterations: list[int] = []
+        self.frame_index: list[int | None] = []
+        self.flows_used = 0
 
     # -- helpers ---------------------------------------------------------------------
 
@@ -607,8 +612,12 @@ class StarInertialEstimator:
         cov_p = R @ cov[3:, 3:] @ R.T
         return pose, np.asarray(v), bias, Mr.matrix(), cov, cov_p
 
-    def step(self, t_ns: int, obs: FrameObservation | None) -> None:
-        """Add the keyframe at ``t_ns`` (with its frame, if solved) and update the online estimate."""
+    def step(self, t_ns: int, obs: FrameObservation | None, frame_index: int | None = None, flow=None) -> None:
+        """Add the keyframe at ``t_ns`` (with its frame, if solved) and update the online estimate.
+
+        frame_index: the frame taken at this keyframe (solved or not); flow(i_prev, i, prev_R_cur_pred)
+        -> StarFlow | None gives the camera's rotation between consecutive frames from their stars.
+        """
         k = len(self.t)
         t_prev = self.t[-1]
         if t_ns <= t_prev:
@@ -649,6 +658,14 @@ class StarInertialEstimator:
         if obs is not None:
             self.frames[k] = obs
             self._add_frame_factors(k, obs, graph, values, gate=True)
+        prev_frame = self.frame_index[-1] if self.frame_index else None
+        self.frame_index.append(frame_index)
+        if flow is not None and frame_index is not None and prev_frame is not None and frame_index == prev_frame + 1:
+            f = self._flow_factor(k, pim, pose_i, pose_j, cur, flow(prev_frame, frame_index, self._cam_delta(pim, cur)))
+            if f is not None:
+                graph.add(f)
+                self.graph.add(f)
+                self.flows_used += 1
         self._add_baro(k, t_ns, graph)
         try:
             self._update(graph, values, {X(k): t_ns, V(k): t_ns, B(k): t_ns, G(k - 1): t_prev, M(k): t_ns, Z(k): t_ns})
@@ -669,12 +686,39 @@ class StarInertialEstimator:
         self.online_rows.append((t_ns, np.asarray(pose.translation()), v, pose.rotation().matrix(), bias.accelerometer(),
                                  bias.gyroscope(), cov_p, obs is not None, Mh, z))
 
+    def _cam_delta(self, pim, cur) -> np.ndarray:
+        """Gyro-predicted inertial rotation camera(k-1) <- camera(k)."""
+        Rbc = self.R_bc0 @ cur["M"]
+        return Rbc.T @ pim.deltaRij().matrix() @ Rbc
+
+    def _flow_factor(self, k: int, pim, pose_i: gtsam.Pose3, pose_j: gtsam.Pose3, cur, sf):
+        """Star flow as a relative-rotation factor between X(k-1) and X(k) (translation left free)."""
+        if sf is None:
+            return None
+        Rbc = self.R_bc0 @ cur["M"]
+        d_body = Rbc @ sf.prev_R_cur @ Rbc.T  # inertial body rotation k-1 <- k
+        Ri = pose_i.rotation().matrix()
+        dt = pim.deltaTij()
+        earth_turn = gtsam.Rot3.Expmap(-earth.EARTH_RATE_ECEF_RAD_S * dt).matrix()
+        rel = Ri.T @ earth_turn @ Ri @ d_body  # ECEF: R(k-1)^T R(k)
+        t_rel = Ri.T @ (np.asarray(pose_j.translation()) - np.asarray(pose_i.translation()))
+        cov = np.zeros((6, 6))
+        # Measured against the refit plate attitudes of consecutive rendered frames: the flow differs by
+        # ~1.5" across and ~8" about the boresight, far above its formal sigma (centroid biases that
+        # do not average out between two frames); that floor is its honest sigma.
+        floor = np.diag(np.radians(np.array(STAR_FLOW_FLOOR_ARCSEC) / 3600.0) ** 2)
+        cov[:3, :3] = Rbc @ (sf.cov_rad2 + floor) @ Rbc.T
+        cov[3:, 3:] = np.eye(3) * 1e8  # translation: no information
+        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber_k),
+                                               gtsam.noiseModel.Gaussian.Covariance(cov))
+        return gtsam.BetweenFactorPose3(X(k - 1), X(k), gtsam.Pose3(gtsam.Rot3(rel), t_rel), noise)
+
     def rollback(self) -> None:
         """Forget a keyframe whose update failed: its states and factors leave the batch graph."""
         k = len(self.online_rows)
         if len(self.t) <= k:
             return
-        del self.t[k:], self.frame_used[k:]
+        del self.t[k:], self.frame_used[k:], self.frame_index[k:]
         self.frames = {i: o for i, o in self.frames.items() if i < k}
         dropped = {X(k), V(k), B(k), M(k), Z(k), G(k - 1)}
         keep = gtsam.NonlinearFactorGraph()
@@ -790,6 +834,7 @@ def _rows_to_trajectory(name: str, rows: list[tuple]) -> Trajectory:
 def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_nominal: np.ndarray,
                config: FusionConfig = FusionConfig(), *, baro=None, smooth: bool = True,
                known_start: Callable[[int], KnownState | None] | None = None,
+               flow: Callable | None = None,
                progress: Callable[[str], None] | None = None) -> FusionResult:
     """Run the estimator over a recorded flight in time order (as if live), then smooth the whole graph.
 
@@ -824,6 +869,7 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
     if start is None:
         raise InputError("no frame of the flight could be solved: the estimator needs at least one star fix to start")
     est.record_first()
+    est.frame_index = [inside[start]]
     remaining = inside[start + 1:]
     frame_at = {int(frame_t[i]): i for i in remaining}
     kts = keyframe_times([int(frame_t[i]) for i in remaining], est.t[0], t_imu1, config.keyframe_interval_s)
@@ -844,7 +890,7 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
             timing["solve_s"] += time.perf_counter() - t0
         t1 = time.perf_counter()
         try:
-            est.step(t, obs)
+            est.step(t, obs, frame_at.get(t), flow)
         except (RuntimeError, InputError) as exc:  # solver failure or a non-finite estimate: keep what was estimated
             est.rollback()
             est._warn(f"the estimator failed at t={t} ns ({str(exc).strip().splitlines()[0]}); "
@@ -861,4 +907,4 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
         smoothed, mount, baro_off = est.smooth()
         timing["smooth_s"] = time.perf_counter() - t2
     return FusionResult(online, smoothed, mount, baro_off, tuple(est.warnings), timing, used, est.fixes_rejected,
-                        est.attitudes_rejected)
+                        est.attitudes_rejected, est.flows_used)

@@ -86,9 +86,17 @@ def fuse_flight_log(log, config: FusionConfig = FusionConfig(), *, smooth: bool 
         exposure = frame.exposure_s if np.isfinite(frame.exposure_s) else 0.5
         return FrameObservation(int(frame.t_ns), fix.ecef_R_cam, fix.attitude_cov_cam_rad2, exposure, fix.stars_matched)
 
+    def flow(i_prev: int, i: int, prev_R_cur_pred: np.ndarray):
+        from starfusion.fusion.star_flow import star_flow
+
+        a, b = fixes[i_prev], fixes[i]
+        if a is None or b is None or a.stars is None or b.stars is None:
+            return None
+        return star_flow(a.stars, b.stars, camera, prev_R_cur_pred)
+
     known = known_start_from_gnss(log) if start_from_gnss else None
     result = run_fusion(log.imu, frame_t, observe, body_R_cam, config, baro=baro, smooth=smooth, known_start=known,
-                        progress=progress)
+                        flow=flow if config.use_star_flow else None, progress=progress)
     return result, fixes
 
 
@@ -133,7 +141,7 @@ def write_fusion_output(path, result: FusionResult, *, source: str = "", config:
 
 def fusion_summary(result: FusionResult) -> str:
     mis = np.degrees(result.mount_misalignment_rad) * 3600
-    parts = [f"{result.frames_used} frames used"]
+    parts = [f"{result.frames_used} frames used", f"{result.flows_used} star-flow factors"]
     if result.fixes_rejected or result.attitudes_rejected:
         parts.append(f"{result.fixes_rejected} fixes and {result.attitudes_rejected} plate attitudes rejected")
     parts.append("camera mount misalignment estimate " + ", ".join(f"{x:+.0f}\"" for x in mis))
