@@ -761,10 +761,16 @@ class StarInertialEstimator:
         for _ in range(max(1, self.cfg.smoothing_passes)):
             graph = self._graph_with_fixes(values) if self.cfg.use_fixes else self.graph
             ordering = graph.orderingCOLAMD()
+            err = graph.error(values)
             for _ in range(3):
                 bayes_tree = graph.linearize(values).eliminateMultifrontal(ordering, gtsam.EliminateQR)
                 delta = bayes_tree.optimize()
-                values = values.retract(delta)
+                trial = values.retract(delta)
+                err_trial = graph.error(trial)
+                if not np.isfinite(err_trial) or err_trial > err:  # an undamped step that does not help: keep
+                    self._warn(f"smoothing: a Gauss-Newton step raised the cost ({err:.4g} -> {err_trial:.4g}); kept the previous estimate")
+                    break
+                values, err = trial, err_trial
                 if max(np.max(np.abs(delta.at(X(k))[3:])) for k in range(0, n, max(1, n // 50))) < 0.5:
                     break
         # marginals through iSAM2 (QR): the Bayes tree's own marginals use Cholesky, which throws here
