@@ -170,3 +170,24 @@ def test_config_validation():
         FusionConfig(vehicle_accel_sigma_m_s2=-1.0)
     assert math.isfinite(FusionConfig().huber_k)
     assert isinstance(FrameObservation(0, np.eye(3), np.eye(3)).exposure_s, float)
+
+
+def test_solver_failure_keeps_the_estimate_so_far(flight, monkeypatch):
+    """GTSAM throwing mid-flight (e.g. an indeterminate system): a warning, the estimate up to there, no crash."""
+    from starfusion.fusion.estimator import StarInertialEstimator
+
+    log, t, obs = flight
+    calls = {"n": 0}
+    original = StarInertialEstimator._update
+
+    def flaky(self, graph, values, stamps):
+        calls["n"] += 1
+        if calls["n"] == 120:
+            raise RuntimeError("Indeterminate linear system detected while working near variable x119")
+        return original(self, graph, values, stamps)
+
+    monkeypatch.setattr(StarInertialEstimator, "_update", flaky)
+    with pytest.warns(FusionWarning, match="estimator failed"):
+        res = _run(log, t, obs)
+    assert 100 <= len(res.online) < 125 and len(res.smoothed) == len(res.online)
+    assert np.all(np.isfinite(res.smoothed.position_ecef_m))

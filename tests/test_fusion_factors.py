@@ -20,7 +20,6 @@ def _numeric_jacobians(factor, values: gtsam.Values, keys, eps=1e-6):
     for key in keys:
         if values.exists(key):
             v = values
-            dim = {gtsam.Pose3: 6, gtsam.Rot3: 3}
             try:
                 x = v.atPose3(key)
                 d = 6
@@ -31,7 +30,6 @@ def _numeric_jacobians(factor, values: gtsam.Values, keys, eps=1e-6):
                 except RuntimeError:
                     x = np.asarray(v.atVector(key))
                     d = len(x)
-            del dim
             J = np.zeros((len(base), d))
             for i in range(d):
                 delta = np.zeros(d)

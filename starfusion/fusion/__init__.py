@@ -11,3 +11,6 @@ from starfusion.fusion.estimator import (  # noqa: F401
     Trajectory,
     run_fusion,
 )
+
+__all__ = ["FrameObservation", "FusionConfig", "FusionResult", "FusionWarning", "ImuNoise", "KnownState",
+           "StarInertialEstimator", "Trajectory", "run_fusion"]

@@ -33,8 +33,8 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import dataclass, field, replace
-from typing import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
 
 import gtsam
 import numpy as np
@@ -371,7 +371,6 @@ class StarInertialEstimator:
         self.fixes_rejected = 0
         self.attitudes_rejected = 0
         self.current: dict | None = None
-        self.lm_iterations: list[int] = []
         self.frame_index: list[int | None] = []
         self.flows_used = 0
 
@@ -585,8 +584,6 @@ class StarInertialEstimator:
         self.graph.add(f)
 
     def _update(self, graph, values, stamps: dict[int, int]) -> None:
-        for i in range(graph.size()):
-            pass
         if self.smoother is not None:
             ts = gtsam.FixedLagSmootherKeyTimestampMap()
             for key, t in stamps.items():
@@ -667,11 +664,8 @@ class StarInertialEstimator:
                 self.graph.add(f)
                 self.flows_used += 1
         self._add_baro(k, t_ns, graph)
-        try:
-            self._update(graph, values, {X(k): t_ns, V(k): t_ns, B(k): t_ns, G(k - 1): t_prev, M(k): t_ns, Z(k): t_ns})
-        except RuntimeError as exc:  # keep the run alive: drop this keyframe's frame factors and retry
-            self._warn(f"iSAM2 update at t={t_ns} ns failed ({exc}); retried without the frame")
-            raise
+        # a failure here (RuntimeError from GTSAM) is handled by run_fusion: rollback, warning, estimate kept
+        self._update(graph, values, {X(k): t_ns, V(k): t_ns, B(k): t_ns, G(k - 1): t_prev, M(k): t_ns, Z(k): t_ns})
         pose, v, bias, Mh, cov, cov_p = self._estimate(k)
         if not (np.all(np.isfinite(np.asarray(pose.translation()))) and np.all(np.isfinite(cov_p))):
             raise InputError("non-finite estimate")
@@ -786,9 +780,6 @@ class StarInertialEstimator:
                          bias.accelerometer(), bias.gyroscope(), R @ cov[3:, 3:] @ R.T, self.frame_used[k]))
         return (_rows_to_trajectory("smoothed", rows), _mount_rotvec(values.atRot3(M(n - 1)).matrix()),
                 float(values.atVector(Z(n - 1))[0]))
-
-    def _with_priors(self, graph):
-        return graph  # priors are in self.graph already (added at initialisation)
 
     def _graph_with_fixes(self, values) -> gtsam.NonlinearFactorGraph:
         """The graph with every fix factor rebuilt at the current estimate (bias, velocity, attitude)."""

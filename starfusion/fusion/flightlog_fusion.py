@@ -150,7 +150,8 @@ def fusion_summary(result: FusionResult) -> str:
     return "; ".join(parts)
 
 
-__all__ = ["baro_heights", "fuse_flight_log", "trajectory_geodetic", "write_fusion_output", "fusion_summary", "math"]
+__all__ = ["baro_heights", "fuse_flight_log", "fusion_summary", "known_start_from_gnss", "single_frame_fixes",
+           "trajectory_geodetic", "write_fusion_output"]
 
 
 def single_frame_fixes(imu, stamps, observations, body_R_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
