@@ -850,6 +850,8 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
     if np.any(np.diff(frame_t) < 0):
         est._warn("frame stamps are not in time order: frames are taken in stamp order")
     inside = [int(i) for i in order if t_imu0 <= frame_t[i] <= t_imu1]
+    if len(inside) < len(frame_t):
+        est._warn(f"{len(frame_t) - len(inside)} frames lie outside the IMU's time span and are not used")
     # first solved frame starts the estimate
     start = None
     for n, i in enumerate(inside):
