@@ -43,8 +43,16 @@ from gtsam.symbol_shorthand import B, G, M, V, X, Z
 from starfusion import earth
 from starfusion.errors import InputError
 from starfusion.fusion import factors
+from starfusion.fusion.preintegration import (  # noqa: F401 (re-exported)
+    NS,
+    ImuNoise,
+    _imu_params,
+    _ImuCursor,
+    _interval_params,
+    keyframe_times,
+    predict_state,
+)
 
-NS = 1_000_000_000
 # The camera mount misalignment M(k) and the baro offset Z(k) are per-keyframe
 # random walks (a mount that flexes a little, weather that drifts), not single
 # global variables: a variable tied to every keyframe makes each iSAM2 update
@@ -80,42 +88,6 @@ class KnownState:
     velocity_ecef_m_s: np.ndarray
     position_sigma_m: float = 10.0
     velocity_sigma_m_s: float = 0.5
-
-
-@dataclass(frozen=True)
-class ImuNoise:
-    """Continuous-time IMU noise for preintegration (SI), e.g. from a grade's datasheet."""
-
-    accel_noise_m_s2_rt_hz: float
-    gyro_noise_rad_s_rt_hz: float
-    accel_bias_rw_m_s2_rt_s: float
-    gyro_bias_rw_rad_s_rt_s: float
-    accel_turn_on_sigma_m_s2: float
-    gyro_turn_on_sigma_rad_s: float
-    # scale factor + axis misalignment (fraction): errors proportional to the
-    # manoeuvre that a constant bias cannot follow
-    accel_scale_error: float = 0.0
-    gyro_scale_error: float = 0.0
-
-    @classmethod
-    def from_grade(cls, grade: str) -> "ImuNoise":
-        from starfusion.sim.imu import imu_grade
-
-        g = imu_grade(grade)
-        tau = g.bias_correlation_time_s
-        # Gauss-Markov bias (sigma, tau) as a random walk of the same short-term growth: q = 2 sigma^2 / tau.
-        # Scale factor and axis misalignment act as extra bias in manoeuvres: folded in at 1 g.
-        sf_acc = 9.81 * (g.accel_scale_factor_ppm * 1e-6 + math.radians(g.axis_misalignment_deg))
-        return cls(
-            accel_noise_m_s2_rt_hz=g.accel_noise_m_s2_rt_hz,
-            gyro_noise_rad_s_rt_hz=max(g.gyro_noise_rad_s_rt_hz, 1e-7),
-            accel_bias_rw_m_s2_rt_s=math.sqrt(2.0 * g.accel_bias_instability_m_s2**2 / tau + (0.02 * sf_acc) ** 2 / 60.0),
-            gyro_bias_rw_rad_s_rt_s=math.sqrt(2.0 * g.gyro_bias_instability_rad_s**2 / tau) + 1e-7,
-            accel_turn_on_sigma_m_s2=math.hypot(g.accel_turn_on_bias_m_s2, sf_acc),
-            gyro_turn_on_sigma_rad_s=max(g.gyro_turn_on_bias_rad_s, 1e-6),
-            accel_scale_error=g.accel_scale_factor_ppm * 1e-6 + math.radians(g.axis_misalignment_deg),
-            gyro_scale_error=g.gyro_scale_factor_ppm * 1e-6 + math.radians(g.axis_misalignment_deg),
-        )
 
 
 @dataclass(frozen=True)
@@ -195,34 +167,6 @@ class FusionResult:
 FrameSource = Callable[[int, np.ndarray | None], FrameObservation | None]
 
 
-def _imu_params(noise: ImuNoise) -> gtsam.PreintegrationCombinedParams:
-    p = gtsam.PreintegrationCombinedParams(np.zeros(3))  # gravitation comes from the G variables
-    p.setAccelerometerCovariance(np.eye(3) * noise.accel_noise_m_s2_rt_hz**2)
-    p.setGyroscopeCovariance(np.eye(3) * noise.gyro_noise_rad_s_rt_hz**2)
-    p.setIntegrationCovariance(np.eye(3) * 1e-12)
-    p.setBiasAccCovariance(np.eye(3) * noise.accel_bias_rw_m_s2_rt_s**2)
-    p.setBiasOmegaCovariance(np.eye(3) * noise.gyro_bias_rw_rad_s_rt_s**2)
-    p.setOmegaCoriolis(earth.EARTH_RATE_ECEF_RAD_S.copy())
-    return p
-
-
-def _interval_params(noise: ImuNoise, base: gtsam.PreintegrationCombinedParams, f_dev_m_s2: float,
-                     rate_rad_s: float) -> gtsam.PreintegrationCombinedParams:
-    """Preintegration noise for one interval: white noise plus scale-factor/misalignment error of this manoeuvre.
-
-    A turn changes the specific force by f_dev and the rate by w: the
-    sensor's scale and axis errors then act like a bias step the bias state
-    cannot follow; it is added as white noise over the ~1 s interval.
-    """
-    if noise.accel_scale_error * f_dev_m_s2 < 0.2 * noise.accel_noise_m_s2_rt_hz and \
-            noise.gyro_scale_error * rate_rad_s < 0.2 * noise.gyro_noise_rad_s_rt_hz:
-        return base
-    p = _imu_params(noise)
-    p.setAccelerometerCovariance(np.eye(3) * (noise.accel_noise_m_s2_rt_hz**2 + (noise.accel_scale_error * f_dev_m_s2) ** 2))
-    p.setGyroscopeCovariance(np.eye(3) * (noise.gyro_noise_rad_s_rt_hz**2 + (noise.gyro_scale_error * rate_rad_s) ** 2))
-    return p
-
-
 def _isam_params() -> gtsam.ISAM2Params:
     params = gtsam.ISAM2Params()
     params.setFactorization("QR")  # Cholesky throws on this badly scaled problem (gtsam 4.3)
@@ -240,107 +184,6 @@ def _unit(v: np.ndarray) -> np.ndarray:
 def _enu_basis(p_ecef: np.ndarray) -> np.ndarray:
     lat, lon, _ = earth.geodetic_from_ecef(p_ecef)
     return earth.ecef_R_enu(float(lat), float(lon))
-
-
-class _ImuCursor:
-    """Walks the IMU stream, integrating into a preintegration object between keyframe times."""
-
-    def __init__(self, t_ns: np.ndarray, accel: np.ndarray, gyro: np.ndarray, max_gap_s: float, warn: Callable[[str], None]):
-        self.t, self.f, self.w = t_ns, accel, gyro
-        self.i = 0
-        self.max_gap_ns = int(max_gap_s * NS)
-        self.warn = warn
-
-    def seek(self, t_ns: int) -> None:
-        self.i = max(0, int(np.searchsorted(self.t, t_ns, side="right")) - 1)
-
-    def integrate(self, pim, t_from_ns: int, t_to_ns: int) -> None:
-        """Integrate [t_from, t_to]: samples are instantaneous, so each piece takes the value interpolated
-        at its midpoint (trapezoid; a zero-order hold lags by half a sample, ~20 m in 5 minutes of turns)."""
-        t, n = self.t, len(self.t)
-        i = max(0, int(np.searchsorted(t, t_from_ns, side="right")) - 1)
-        cur = int(t_from_ns)
-        while cur < t_to_ns:
-            t_next = int(t[i + 1]) if i + 1 < n and t[i + 1] > cur else int(t_to_ns)
-            end = min(t_next, int(t_to_ns))
-            if end > cur:
-                if i + 1 < n and t[i] <= cur and t[i + 1] > cur:
-                    span = int(t[i + 1] - t[i])
-                    if span > self.max_gap_ns:
-                        self.warn(f"IMU gap of {span / NS:.3f} s after t={int(t[i])} ns: coasting on the interpolated samples")
-                    w = ((cur + end) / 2 - t[i]) / span
-                    f = self.f[i] * (1 - w) + self.f[i + 1] * w
-                    g = self.w[i] * (1 - w) + self.w[i + 1] * w
-                else:
-                    if end - cur > self.max_gap_ns:
-                        self.warn(f"no IMU samples for {(end - cur) / NS:.3f} s after t={cur} ns: coasting on the last sample")
-                    f, g = self.f[min(i, n - 1)], self.w[min(i, n - 1)]
-                pim.integrateMeasurement(f, g, (end - cur) / NS)
-            cur = end
-            if i + 1 < n and end >= t[i + 1]:
-                i += 1
-
-    def stats(self, t_lo_ns: int, t_hi_ns: int) -> tuple[float, float] | None:
-        """(largest |specific force| - 1 g deviation, largest rate) over the window: the manoeuvre's size."""
-        lo = int(np.searchsorted(self.t, t_lo_ns))
-        hi = int(np.searchsorted(self.t, t_hi_ns, side="right"))
-        if hi <= lo:
-            return None
-        f = np.linalg.norm(self.f[lo:hi], axis=1)
-        w = np.linalg.norm(self.w[lo:hi], axis=1)
-        return float(np.max(np.abs(f - 9.81))), float(np.max(w))
-
-    def mean(self, t_lo_ns: int, t_hi_ns: int) -> tuple[np.ndarray, np.ndarray] | None:
-        lo = int(np.searchsorted(self.t, t_lo_ns))
-        hi = int(np.searchsorted(self.t, t_hi_ns, side="right"))
-        if hi <= lo:
-            return None
-        return self.f[lo:hi].mean(axis=0), self.w[lo:hi].mean(axis=0)
-
-
-def predict_state(pim, pose_i: gtsam.Pose3, v_i: np.ndarray, bias, g_i: np.ndarray) -> tuple[gtsam.Pose3, np.ndarray]:
-    """The state at the end of ``pim`` where the gravity-vector IMU factor's residual is zero.
-
-    ``pim.predict`` leaves out terms the factor has (Earth-rate centrifugal,
-    ~5e-4 m/s per second here), so its prediction is corrected by one step on
-    the factor's own residual (it is linear in position and velocity).
-    """
-    dt = pim.deltaTij()
-    nav = pim.predict(gtsam.NavState(pose_i, v_i), bias)
-    pose_j = gtsam.Pose3(nav.attitude(), np.asarray(nav.position()) + 0.5 * g_i * dt * dt)
-    v_j = np.asarray(nav.velocity()) + g_i * dt
-    vals = gtsam.Values()
-    vals.insert(X(0), pose_i)
-    vals.insert(X(1), pose_j)
-    vals.insert(V(0), np.asarray(v_i, dtype=np.float64))
-    vals.insert(V(1), v_j)
-    vals.insert(B(0), bias)
-    vals.insert(B(1), bias)
-    vals.insert(G(0), np.asarray(g_i, dtype=np.float64))
-    fac = gtsam.CombinedImuFactorWithGravityVector(X(0), V(0), X(1), V(1), B(0), B(1), G(0), pim)
-    r = fac.unwhitenedError(vals)
-    Ri = pose_i.rotation().matrix()
-    # GTSAM's residual is (prediction - state) in frame i
-    pose_j = gtsam.Pose3(pose_j.rotation().compose(gtsam.Rot3.Expmap(r[0:3])), np.asarray(pose_j.translation()) + Ri @ r[3:6])
-    return pose_j, v_j + Ri @ r[6:9]
-
-
-def keyframe_times(frame_t_ns: Sequence[int], t_start_ns: int, t_end_ns: int, interval_s: float) -> np.ndarray:
-    """Frame times inside [start, end], plus fill-in times so no interval exceeds 1.5 x ``interval_s``."""
-    step = int(interval_s * NS)
-    ft = np.asarray([t for t in frame_t_ns if t_start_ns <= t <= t_end_ns], dtype=np.int64)
-    out: list[int] = []
-    last = int(ft[0]) if len(ft) else t_start_ns
-    out.append(last)
-    for t in list(ft[1:]) + [t_end_ns]:
-        t = int(t)
-        while t - last > 1.5 * step:
-            last += step
-            out.append(last)
-        if t > last and (t in ft or t - last >= step // 2):
-            out.append(t)
-            last = t
-    return np.unique(np.asarray(out, dtype=np.int64))
 
 
 class StarInertialEstimator:
