@@ -133,6 +133,16 @@ def geodetic_from_ecef(position_ecef_m) -> tuple[np.ndarray, np.ndarray, np.ndar
 # --- local level frames --------------------------------------------------------
 
 
+def latitude_longitude_of_direction(direction_ecef) -> tuple[float, float]:
+    """(latitude, longitude) in degrees of a unit ECEF direction: where it is the zenith.
+
+    For a plumb-line direction these are astronomical latitude and longitude.
+    """
+    u = np.asarray(direction_ecef, dtype=np.float64)
+    u = u / np.linalg.norm(u)
+    return math.degrees(math.asin(float(np.clip(u[2], -1.0, 1.0)))), math.degrees(math.atan2(u[1], u[0]))
+
+
 def ecef_R_enu(latitude_deg, longitude_deg) -> np.ndarray:
     """Rotation (..., 3, 3) from local ENU (east, north, up) to ECEF at a geodetic point.
 

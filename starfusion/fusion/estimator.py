@@ -177,10 +177,6 @@ def _isam_params() -> gtsam.ISAM2Params:
     return params
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v)
-
-
 def _enu_basis(p_ecef: np.ndarray) -> np.ndarray:
     lat, lon, _ = earth.geodetic_from_ecef(p_ecef)
     return earth.ecef_R_enu(float(lat), float(lon))
@@ -240,21 +236,10 @@ class StarInertialEstimator:
             return None
         return float(self.baro[1][best]), float(self.baro[2][best])
 
-    def _vertical_body(self, t_ns: int, obs: FrameObservation, R: np.ndarray, v: np.ndarray, bias) -> np.ndarray | None:
-        """Accelerometer vertical over the exposure, corrected by bias, Coriolis and centripetal acceleration."""
+    def _exposure_imu(self, obs: FrameObservation) -> tuple[np.ndarray, np.ndarray] | None:
+        """Mean specific force and rate over the frame's exposure."""
         half = int(0.5 * (obs.exposure_s if np.isfinite(obs.exposure_s) else 0.5) * NS)
-        m = self.imu.mean(t_ns - half, t_ns + half)
-        if m is None:
-            return None
-        f, w = m
-        f = f - bias.accelerometer()
-        w_eb = w - bias.gyroscope() - R.T @ earth.EARTH_RATE_ECEF_RAD_S
-        a_ecef = np.cross(R @ w_eb, v) + 2.0 * np.cross(earth.EARTH_RATE_ECEF_RAD_S, v)
-        up = f - R.T @ a_ecef
-        n = float(np.linalg.norm(up))
-        if n < 1.0:
-            return None
-        return up / n, w_eb, n
+        return self.imu.mean(obs.t_ns - half, obs.t_ns + half)
 
     def _fix_point(self, obs: FrameObservation, f: np.ndarray, w: np.ndarray, R: np.ndarray, v: np.ndarray,
                    b6: np.ndarray, mount_rotvec: np.ndarray, h: float) -> tuple[np.ndarray, float, float]:
@@ -265,9 +250,7 @@ class StarInertialEstimator:
         up = f - b6[:3] - R.T @ a_ecef
         g_mag = float(np.linalg.norm(up))
         up_cam = (self.R_bc0 @ gtsam.Rot3.Expmap(mount_rotvec).matrix()).T @ (up / g_mag)
-        zen = _unit(obs.ecef_R_cam @ up_cam)
-        lat = math.degrees(math.asin(zen[2]))
-        lon = math.degrees(math.atan2(zen[1], zen[0]))
+        lat, lon = earth.latitude_longitude_of_direction(obs.ecef_R_cam @ up_cam)
         return earth.ecef_from_geodetic(lat, lon, h), g_mag, float(np.linalg.norm(w_eb))
 
     def _fix_factor(self, k: int, obs: FrameObservation, R: np.ndarray, p: np.ndarray, v: np.ndarray, bias, M_hat: np.ndarray,
@@ -280,8 +263,7 @@ class StarInertialEstimator:
         that dependence (Jacobians by finite differences at the estimate), and
         the graph's uncertainty in them reaches the fix.
         """
-        half = int(0.5 * (obs.exposure_s if np.isfinite(obs.exposure_s) else 0.5) * NS)
-        m = self.imu.mean(obs.t_ns - half, obs.t_ns + half)
+        m = self._exposure_imu(obs)
         if m is None:
             return None
         f, w = m
@@ -339,21 +321,17 @@ class StarInertialEstimator:
         ``known``: position and velocity known at the start (e.g. the last GNSS
         solution before it was lost), with their sigmas.
         """
-        self.imu.seek(t_ns)
         R = obs.ecef_R_cam @ self.R_bc0.T
         zero_bias = gtsam.imuBias.ConstantBias()
-        # rough fix at an arbitrary point on the zenith line: vertical from the raw accelerometer
-        got = self._vertical_body(t_ns, obs, R, np.zeros(3), zero_bias)
-        if got is None:
+        m = self._exposure_imu(obs)
+        if m is None:
             return False
-        up_cam = self.R_bc0.T @ got[0]
-        zen = _unit(obs.ecef_R_cam @ up_cam)
-        h0 = 0.0
         b = self._baro_near(t_ns)
-        if b is not None:
-            h0 = b[0]
-        lat, lon = math.degrees(math.asin(zen[2])), math.degrees(math.atan2(zen[1], zen[0]))
-        p = earth.ecef_from_geodetic(lat, lon, h0)
+        h0 = b[0] if b is not None else 0.0
+        # rough fix: the vertical from the raw accelerometer (no bias, velocity or mount known yet)
+        p, g_mag, _ = self._fix_point(obs, m[0], m[1], R, np.zeros(3), np.zeros(6), np.zeros(3), h0)
+        if g_mag < 1.0:
+            return False
         # The raw fix is off by the turn-on bias and the mount error (1 mg ~ 6 km, 0.1 deg ~ 11 km).
         # A prior as wide as a consumer IMU's 10 mg (~70 km) was measured to make the online
         # estimate diverge (linearisation far from the truth), so it stays at 30 km.

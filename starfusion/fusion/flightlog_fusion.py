@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import warnings
 from typing import Callable
 
@@ -169,8 +168,7 @@ def single_frame_fixes(imu, stamps, observations, body_R_cam: np.ndarray) -> tup
         if hi <= lo:
             continue
         f = imu.accel_body_m_s2[lo:hi].mean(axis=0)
-        z = o.ecef_R_cam @ (body_R_cam.T @ (f / np.linalg.norm(f)))
-        z /= np.linalg.norm(z)
+        lat, lon = earth.latitude_longitude_of_direction(o.ecef_R_cam @ (body_R_cam.T @ f))
         out_t.append(int(t))
-        out_p.append(earth.ecef_from_geodetic(math.degrees(math.asin(z[2])), math.degrees(math.atan2(z[1], z[0])), 0.0))
+        out_p.append(earth.ecef_from_geodetic(lat, lon, 0.0))
     return np.asarray(out_t, dtype=np.int64), np.asarray(out_p).reshape(-1, 3)

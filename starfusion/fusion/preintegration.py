@@ -88,12 +88,8 @@ class _ImuCursor:
 
     def __init__(self, t_ns: np.ndarray, accel: np.ndarray, gyro: np.ndarray, max_gap_s: float, warn: Callable[[str], None]):
         self.t, self.f, self.w = t_ns, accel, gyro
-        self.i = 0
         self.max_gap_ns = int(max_gap_s * NS)
         self.warn = warn
-
-    def seek(self, t_ns: int) -> None:
-        self.i = max(0, int(np.searchsorted(self.t, t_ns, side="right")) - 1)
 
     def integrate(self, pim, t_from_ns: int, t_to_ns: int) -> None:
         """Integrate [t_from, t_to]: samples are instantaneous, so each piece takes the value interpolated
