@@ -11,6 +11,7 @@ import json
 import sys
 import warnings
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 from starfusion.errors import StarfusionError
 
@@ -169,7 +170,6 @@ def _cmd_fix(args) -> int:
 def _read_manifest(path_text: str, required: tuple[str, ...]):
     """CSV manifest -> (folder the image paths are relative to, rows as dicts)."""
     import csv
-    from pathlib import Path
 
     from starfusion.errors import InputError
 
@@ -188,7 +188,6 @@ def _read_manifest(path_text: str, required: tuple[str, ...]):
 
 
 def _row_image_path(folder, row) -> tuple[str, str]:
-    from pathlib import Path
 
     image = (row.get("image") or "").strip()
     return image, str(Path(image) if Path(image).is_absolute() else folder / image)
@@ -242,7 +241,6 @@ def _add_calibrate(sub) -> None:
 
 
 def _cmd_calibrate(args) -> int:
-    from pathlib import Path
 
     from starfusion.calibrate import CalibrationFrame, calibrate_camera
     from starfusion.detect import detect_stars
@@ -447,16 +445,38 @@ def _fusion_config(args, **kw):
 
 
 def _run_fusion_cmd(args, *, smooth: bool, estimators: tuple[str, ...], **kw) -> int:
+    import signal
+
     from starfusion.flightlog import read_flight_log
-    from starfusion.fusion.flightlog_fusion import fuse_flight_log, fusion_summary, write_fusion_output
+    from starfusion.fusion.flightlog_fusion import FusionOutput, fuse_flight_log, fusion_summary
 
     cfg = _fusion_config(args, **kw)
     log = read_flight_log(args.log)
     progress = (lambda m: print(m, file=sys.stderr, flush=True)) if args.progress else None
-    result, fixes = fuse_flight_log(log, cfg, smooth=smooth, start_from_gnss=args.start_from_gnss, progress=progress)
-    written = write_fusion_output(args.output, result, source=args.log, config=cfg, estimators=estimators)
+
+    def terminate(signum, frame):  # SIGTERM ends the run like Ctrl-C: the output is closed, not cut
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, terminate)
+    out = FusionOutput(args.output, source=args.log, config=cfg, estimators=estimators)
+    try:
+        result, fixes = fuse_flight_log(log, cfg, smooth=smooth, start_from_gnss=args.start_from_gnss, progress=progress,
+                                        on_state=out.online_state)
+        out.finish(result)
+    except KeyboardInterrupt:
+        out.close("interrupted")
+        print(f"interrupted: {args.output} holds the {out.written.get('online', 0)} online states estimated so far",
+              file=sys.stderr)
+        return 130
+    except BaseException:
+        out.close("failed")
+        if not any(out.written.values()):  # refused before the first state (e.g. no frames): leave no file
+            Path(args.output).unlink(missing_ok=True)
+        raise
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     refused = [f for f in fixes if f is not None and not f.ok]
-    rows = ", ".join(f"{n} {name}" for name, n in written.items())
+    rows = ", ".join(f"{n} {name}" for name, n in out.written.items())
     print(f"wrote {args.output}: {rows} states; {fusion_summary(result)}; {len(refused)} frames refused")
     return 0
 
@@ -562,7 +582,6 @@ def _add_demo(sub) -> None:
 
 
 def _cmd_demo(args) -> int:
-    from pathlib import Path
 
     from starfusion.demo import run_demo
 

@@ -57,3 +57,60 @@ def test_smooth_refuses_a_log_without_frames(tmp_path, capsys):
     assert main(["smooth", str(path), "-o", str(tmp_path / "x.mcap")]) == 2
     err = capsys.readouterr().err
     assert "no /star_camera/image frames" in err
+
+
+def _interrupt_at_step(monkeypatch, n: int, action):
+    from starfusion.fusion.estimator import StarInertialEstimator
+
+    real_step = StarInertialEstimator.step
+    calls = {"n": 0}
+
+    def step(self, *a, **kw):
+        calls["n"] += 1
+        if calls["n"] == n:
+            action()
+        return real_step(self, *a, **kw)
+
+    monkeypatch.setattr(StarInertialEstimator, "step", step)
+
+
+@pytest.mark.parametrize("how", ["sigint", "sigterm"])
+def test_interrupted_run_keeps_the_states_so_far(rendered, monkeypatch, capsys, how):
+    import os
+    import signal
+
+    d, path = rendered
+    out = d / f"interrupted_{how}.mcap"
+
+    def interrupt():
+        if how == "sigint":
+            raise KeyboardInterrupt
+        os.kill(os.getpid(), signal.SIGTERM)  # the CLI turns it into an orderly stop
+
+    before = signal.getsignal(signal.SIGTERM)
+    _interrupt_at_step(monkeypatch, 10, interrupt)
+    assert main(["smooth", str(path), "-o", str(out)]) == 130
+    assert "interrupted" in capsys.readouterr().err
+    log = read_flight_log(out)
+    assert not [i for i in log.issues if i.kind != "missing_topic"], log.issues  # a complete file: no truncation
+    assert 9 <= len(log.trajectories["online"]) <= 11
+    assert "smoothed" not in log.trajectories
+    assert log.metadata["starfusion_fusion.result"]["status"] == "interrupted"
+    assert signal.getsignal(signal.SIGTERM) == before  # the CLI's handler is gone again
+
+
+def test_killed_run_leaves_a_readable_file(rendered, monkeypatch, tmp_path):
+    """A run killed outright (no cleanup): the bytes on disk at that moment are a readable, truncated log."""
+    import shutil
+
+    d, path = rendered
+    out, snapshot = d / "killed.mcap", tmp_path / "at_kill.mcap"
+    _interrupt_at_step(monkeypatch, 12, lambda: shutil.copyfile(out, snapshot))
+    assert main(["run", str(path), "-o", str(out)]) == 0
+    log = read_flight_log(snapshot)
+    assert any(i.kind == "truncated" for i in log.issues)
+    # all but the states of the last second of flight time are on disk (chunks close every second)
+    assert len(log.trajectories["online"]) >= 9
+    full = read_flight_log(out)
+    assert full.metadata["starfusion_fusion.result"]["status"] == "complete"
+    np.testing.assert_array_equal(log.trajectories["online"].t_ns, full.trajectories["online"].t_ns[:len(log.trajectories["online"])])

@@ -109,6 +109,7 @@ class FusionConfig:
     initial_position_sigma_m: float = 30_000.0
     initial_velocity_sigma_m_s: float = 100.0
     huber_k: float = 2.0
+    fix_loss: str = "huber"  # robust loss of the fix factors: "huber", "cauchy"
     fix_gate_sigma: float = 8.0
     attitude_gate_arcsec: float = 120.0
     attitude_floor_arcsec: float = 0.3
@@ -292,8 +293,8 @@ class StarInertialEstimator:
             self._warn(f"fix at t={obs.t_ns} ns rejected: {math.hypot(d[0], d[1]):.0f} m from the prediction "
                        f"(gate {self.cfg.fix_gate_sigma} sigma)")
             return None
-        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber_k),
-                                               gtsam.noiseModel.Isotropic.Sigma(2, sig_h))
+        loss = (gtsam.noiseModel.mEstimator.Cauchy if self.cfg.fix_loss == "cauchy" else gtsam.noiseModel.mEstimator.Huber)
+        noise = gtsam.noiseModel.Robust.Create(loss.Create(self.cfg.huber_k), gtsam.noiseModel.Isotropic.Sigma(2, sig_h))
         return factors.linearised_fix(X(k), V(k), B(k), M(k), p0, E, J, v, b6, M_hat, noise)
 
     def _pos_sigma_h(self, k: int) -> float:
@@ -653,13 +654,16 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
                config: FusionConfig = FusionConfig(), *, baro=None, smooth: bool = True,
                known_start: Callable[[int], KnownState | None] | None = None,
                flow: Callable | None = None,
-               progress: Callable[[str], None] | None = None) -> FusionResult:
+               progress: Callable[[str], None] | None = None,
+               on_state: Callable[[int, np.ndarray, np.ndarray], None] | None = None) -> FusionResult:
     """Run the estimator over a recorded flight in time order (as if live), then smooth the whole graph.
 
     imu: ``ImuStream``. frame_t_ns: mid-exposure stamps of the frames.
     observe(i, up_cam_guess) -> FrameObservation or None (frame i refused);
     up_cam_guess is the estimate's vertical in the camera frame (for
     refraction), None before the first fix. baro: (t_ns, height_m, sigma_m).
+    on_state(t_ns, position_ecef_m, cov_position_ecef_m2): each online state
+    as soon as it is estimated (to stream it out; an interrupted run keeps them).
     """
     if len(imu) < 2:
         raise InputError("the flight has fewer than 2 IMU samples: the estimator needs /imu")
@@ -689,6 +693,8 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
     if start is None:
         raise InputError("no frame of the flight could be solved: the estimator needs at least one star fix to start")
     est.record_first()
+    if on_state is not None:
+        on_state(*est.online_rows[0][:2], est.online_rows[0][6])
     est.frame_index = [inside[start]]
     remaining = inside[start + 1:]
     frame_at = {int(frame_t[i]): i for i in remaining}
@@ -709,6 +715,7 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
             obs = observe(frame_at[t], up_cam)
             timing["solve_s"] += time.perf_counter() - t0
         t1 = time.perf_counter()
+        n_rows = len(est.online_rows)
         try:
             est.step(t, obs, frame_at.get(t), flow)
         except (RuntimeError, InputError) as exc:  # solver failure or a non-finite estimate: keep what was estimated
@@ -717,6 +724,8 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
                       "the estimate ends at the keyframe before")
             break
         timing["estimate_s"] += time.perf_counter() - t1
+        if on_state is not None and len(est.online_rows) > n_rows:
+            on_state(*est.online_rows[-1][:2], est.online_rows[-1][6])
         used += obs is not None
         if progress and j % 100 == 0:
             progress(f"fusion: {j + 1}/{len(kts) - 1} keyframes, {used} frames used")

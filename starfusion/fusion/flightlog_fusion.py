@@ -11,6 +11,8 @@ from starfusion import earth
 from starfusion.errors import InputError
 from starfusion.fusion.estimator import FrameObservation, FusionConfig, FusionResult, Trajectory, run_fusion
 
+RESULT_METADATA = "starfusion_fusion.result"  # metadata record written when the run ends
+
 
 def baro_heights(log) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """/baro as (t_ns, standard-atmosphere height m, sigma m), or None when the log has no barometer."""
@@ -49,11 +51,13 @@ def known_start_from_gnss(log, position_sigma_m: float = 10.0, velocity_sigma_m_
 
 def fuse_flight_log(log, config: FusionConfig = FusionConfig(), *, smooth: bool = True, solver=None,
                     start_from_gnss: bool = False,
-                    progress: Callable[[str], None] | None = None) -> tuple[FusionResult, list]:
+                    progress: Callable[[str], None] | None = None,
+                    on_state: Callable | None = None) -> tuple[FusionResult, list]:
     """Run the estimator over ``log`` (a ``FlightLog``): every frame plate-solved at its turn.
 
     Returns the result and the per-frame ``ZenithFix`` list (refused ones
-    carry their reason).
+    carry their reason). on_state(t_ns, position_ecef_m, cov_ecef_m2): each
+    online state as it is estimated (``FusionOutput.online_state``).
     """
     from starfusion.fix import default_solver, zenith_fix
 
@@ -95,47 +99,86 @@ def fuse_flight_log(log, config: FusionConfig = FusionConfig(), *, smooth: bool 
 
     known = known_start_from_gnss(log) if start_from_gnss else None
     result = run_fusion(log.imu, frame_t, observe, body_R_cam, config, baro=baro, smooth=smooth, known_start=known,
-                        flow=flow if config.use_star_flow else None, progress=progress)
+                        flow=flow if config.use_star_flow else None, progress=progress,
+                        on_state=on_state)
     return result, fixes
 
 
-def trajectory_geodetic(traj: Trajectory) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(lat_deg, lon_deg, height_m, cov_enu_m2) of a trajectory (geodetic WGS84)."""
-    lat, lon, h = earth.geodetic_from_ecef(traj.position_ecef_m)
-    lat, lon, h = np.atleast_1d(lat), np.atleast_1d(lon), np.atleast_1d(h)
-    cov = np.empty((len(lat), 3, 3))
-    for i in range(len(lat)):
-        E = earth.ecef_R_enu(float(lat[i]), float(lon[i]))
-        cov[i] = E.T @ traj.cov_position_ecef_m2[i] @ E
-    return lat, lon, h, cov
+class FusionOutput:
+    """/starfusion/trajectory written as it is estimated (docs/flight_log.md).
+
+    Each online state goes out when the estimator has it (the writer closes a
+    chunk every second of flight time, so an interrupted run keeps all but
+    the last second); the smoothed states and the result record
+    ``starfusion_fusion.result`` (status, frames used, mount and baro offset
+    estimates) follow at the end. ``close(status)`` is safe after a failure:
+    the file ends with a proper summary and says how the run ended.
+    """
+
+    def __init__(self, path, *, source: str = "", config: FusionConfig | None = None,
+                 estimators: tuple[str, ...] = ("online", "smoothed")):
+        from dataclasses import asdict
+
+        from starfusion.flightlog.writer import FlightLogWriter
+
+        meta = {"source_log": str(source)}
+        if config is not None:
+            meta.update({f"config.{k}": str(v) for k, v in asdict(config).items()})
+        self.estimators = estimators
+        self.written: dict[str, int] = {name: 0 for name in estimators}
+        self._out = FlightLogWriter(path, metadata={"starfusion_fusion": meta}, max_chunk_duration_s=1.0)
+        self._done = False
+
+    def online_state(self, t_ns: int, position_ecef_m: np.ndarray, cov_position_ecef_m2: np.ndarray) -> None:
+        if "online" in self.estimators:
+            self._state("online", t_ns, position_ecef_m, cov_position_ecef_m2)
+
+    def _state(self, name: str, t_ns: int, p_ecef: np.ndarray, cov_ecef: np.ndarray) -> None:
+        lat, lon, h = earth.geodetic_from_ecef(np.asarray(p_ecef, dtype=np.float64))
+        E = earth.ecef_R_enu(float(lat), float(lon))
+        self._out.write_trajectory_state(int(t_ns), float(lat), float(lon), float(h), E.T @ cov_ecef @ E, estimator=name)
+        self.written[name] += 1
+
+    def finish(self, result: FusionResult) -> None:
+        """The smoothed trajectory (if asked for) and the result record; then close."""
+        traj = result.smoothed
+        if traj is not None and "smoothed" in self.estimators:
+            for i in range(len(traj)):
+                self._state("smoothed", traj.t_ns[i], traj.position_ecef_m[i], traj.cov_position_ecef_m2[i])
+        mis = np.degrees(result.mount_misalignment_rad) * 3600
+        self._out.write_metadata(RESULT_METADATA, {
+            "status": "complete", "frames_used": str(result.frames_used),
+            "mount_misalignment_cam_arcsec": ",".join(f"{x:.2f}" for x in mis),
+            "baro_offset_m": f"{result.baro_offset_m:.2f}",
+            **{f"states.{k}": str(v) for k, v in self.written.items()}})
+        self._done = True
+        self._out.close()
+
+    def close(self, status: str = "interrupted") -> None:
+        """End the file; without ``finish`` the result record says ``status`` (what was written is kept)."""
+        if not self._done:
+            self._done = True
+            self._out.write_metadata(RESULT_METADATA, {"status": status,
+                                                       **{f"states.{k}": str(v) for k, v in self.written.items()}})
+        self._out.close()
+
+    def __enter__(self) -> "FusionOutput":
+        return self
+
+    def __exit__(self, exc_type, *exc) -> None:
+        self.close("interrupted" if exc_type is KeyboardInterrupt else "failed")
 
 
 def write_fusion_output(path, result: FusionResult, *, source: str = "", config: FusionConfig | None = None,
                         estimators: tuple[str, ...] = ("online", "smoothed")) -> dict[str, int]:
-    """Write /starfusion/trajectory (one channel per estimator) with ENU covariances; returns rows per estimator."""
-    from dataclasses import asdict
-
-    from starfusion.flightlog.writer import FlightLogWriter
-
-    meta = {"source_log": str(source), "frames_used": str(result.frames_used),
-            "mount_misalignment_cam_arcsec": ",".join(f"{x:.2f}" for x in np.degrees(result.mount_misalignment_rad) * 3600),
-            "baro_offset_m": f"{result.baro_offset_m:.2f}"}
-    if config is not None:
-        meta.update({f"config.{k}": str(v) for k, v in asdict(config).items()})
-    written: dict[str, int] = {}
-    with FlightLogWriter(path, metadata={"starfusion_fusion": meta}) as out:
-        trajs = [t for t in (result.online, result.smoothed) if t is not None and t.estimator in estimators]
-        # time order across channels keeps the file streamable
-        rows = []
-        for traj in trajs:
-            lat, lon, h, cov = trajectory_geodetic(traj)
-            for i in range(len(traj)):
-                rows.append((int(traj.t_ns[i]), traj.estimator, lat[i], lon[i], h[i], cov[i]))
-            written[traj.estimator] = len(traj)
-        rows.sort(key=lambda r: (r[0], r[1]))
-        for t, name, la, lo, hh, c in rows:
-            out.write_trajectory_state(t, float(la), float(lo), float(hh), c, estimator=name)
-    return written
+    """Write a finished result to ``path`` (see ``FusionOutput``); returns rows per estimator."""
+    with FusionOutput(path, source=source, config=config, estimators=estimators) as out:
+        if result.online is not None:
+            for i in range(len(result.online)):
+                out.online_state(result.online.t_ns[i], result.online.position_ecef_m[i],
+                                 result.online.cov_position_ecef_m2[i])
+        out.finish(result)
+    return {k: v for k, v in out.written.items() if v}
 
 
 def fusion_summary(result: FusionResult) -> str:
@@ -149,8 +192,8 @@ def fusion_summary(result: FusionResult) -> str:
     return "; ".join(parts)
 
 
-__all__ = ["baro_heights", "fuse_flight_log", "fusion_summary", "known_start_from_gnss", "single_frame_fixes",
-           "trajectory_geodetic", "write_fusion_output"]
+__all__ = ["FusionOutput", "RESULT_METADATA", "baro_heights", "fuse_flight_log", "fusion_summary", "known_start_from_gnss", "single_frame_fixes",
+           "write_fusion_output"]
 
 
 def single_frame_fixes(imu, stamps, observations, body_R_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
