@@ -9,7 +9,7 @@ import numpy as np
 
 from starfusion import earth
 from starfusion.errors import InputError
-from starfusion.fusion.estimator import FrameObservation, FusionConfig, FusionResult, Trajectory, run_fusion
+from starfusion.fusion.estimator import FrameObservation, FusionConfig, FusionResult, run_fusion
 
 RESULT_METADATA = "starfusion_fusion.result"  # metadata record written when the run ends
 
