@@ -163,12 +163,15 @@ def scenario_30min(tmp, grade, seed, minutes, args):
     tf, pf = single_frame_fixes(log, stamps, obs)
     hz, _, _ = horizontal_errors(log, tf, pf)
     print(f"  {'single-frame fixes (accel vertical)':34s} {'baseline':9s} horizontal RMS {rms(hz):8.0f} m  median {np.median(hz):7.0f}")
+    online_floor(log, tf, hz, minutes * 60.0)
     td, pd = dead_reckoning(log, int(log.imu.t_ns[0]), int(log.imu.t_ns[-1]))
     hz, _, _ = horizontal_errors(log, td[::100], pd[::100])
     print(f"  {'IMU-only dead reckoning (true start)':34s} {'baseline':9s} horizontal RMS {rms(hz):8.0f} m  final {hz[-1]:7.0f}")
     r = fuse(log, stamps, obs, FusionConfig(imu_grade=grade), from_gnss=True)
-    report_fusion("same, started from GNSS (then denied)", log, r)
-    if args.ablation:
+    report_fusion("known start (GNSS, then denied)", log, r)
+    print(f"  known start: online {minutes * 60.0 / max(r.timing_s['estimate_s'], 1e-9):.0f}x real time; "
+          f"batch smoothing {r.timing_s['smooth_s']:.1f} s")
+    if args.ablation and grade == "tactical":
         for label, cfg in [("loose (fix factors only)", FusionConfig(imu_grade=grade, coupling="loose")),
                            ("tight, no fix factors", FusionConfig(imu_grade=grade, use_fixes=False))]:
             r = fuse(log, stamps, obs, cfg)
@@ -177,6 +180,25 @@ def scenario_30min(tmp, grade, seed, minutes, args):
     true_mis = np.degrees(np.asarray(log.truth.metadata["camera_misalignment_cam_rad"])) * 3600
     print(f"  camera mount misalignment estimate {np.round(mis, 0)}\" vs truth {np.round(true_mis, 0)}\"")
     return rows, res, log
+
+
+def online_floor(log, t_fix_ns, fix_err_m, duration_s, turn_deg=30.0):
+    """What no online estimate from an unknown start can beat: before the first heading change the
+    body-fixed error (accelerometer bias + axis misalignment x 1 g + camera-mount tilt, the single
+    fixes' error) is not observable, so the online error is about the single fixes' until then."""
+    tr = log.truth
+    lat, lon, _ = earth.geodetic_from_ecef(tr.position_ecef_m)
+    E = np.array([earth.ecef_R_enu(a, b) for a, b in zip(lat, lon)])
+    ve = np.einsum("nji,nj->ni", E, tr.velocity_ecef_m_s)
+    hdg = np.unwrap(np.arctan2(ve[:, 0], ve[:, 1]))
+    i = int(np.argmax(np.abs(hdg - hdg[0]) > np.radians(turn_deg)))
+    t_turn_s = (tr.t_ns[i] - tr.t_ns[0]) / NS
+    before = (t_fix_ns - tr.t_ns[0]) / NS < t_turn_s
+    m = float(np.median(fix_err_m[before])) if before.any() else 0.0
+    floor = m * math.sqrt(t_turn_s / duration_s)
+    print(f"  unknown start: first {turn_deg:.0f} deg heading change at {t_turn_s:.0f} s; single-fix error before it "
+          f"median {m:.0f} m -> online RMS over the flight cannot be below ~{floor:.0f} m (aim 200 m)")
+    return floor
 
 
 def bias_report(log, res):
@@ -328,6 +350,7 @@ def main(argv=None) -> int:
     ap.add_argument("--only-consumer", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--only-rendered", action="store_true", help="only the rendered-frame section")
     ap.add_argument("--only-long", action="store_true", help="only the 2-hour and cloud-gap flights")
+    ap.add_argument("--only-short", action="store_true", help="only the 30-minute flights")
     args = ap.parse_args(argv)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     with tempfile.TemporaryDirectory(prefix="bench_fusion_") as d:
@@ -338,10 +361,10 @@ def main(argv=None) -> int:
             scenario_30min(tmp, "tactical", 2101, minutes, args)
         if short:
             scenario_30min(tmp, "consumer_mems", 2102, minutes, args)
-        if not args.quick and not args.only_rendered:
+        if not args.quick and not args.only_rendered and not args.only_short:
             scenario_long(tmp, 2103, 2.0, args)
             scenario_cloud(tmp, 2104, args)
-        if (not args.skip_render and not args.only_long) or args.only_rendered:
+        if (not args.skip_render and not args.only_long and not args.only_short) or args.only_rendered:
             scenario_rendered(tmp, 2105, args)
     return 0
 

@@ -109,7 +109,6 @@ class FusionConfig:
     initial_position_sigma_m: float = 30_000.0
     initial_velocity_sigma_m_s: float = 100.0
     huber_k: float = 2.0
-    fix_loss: str = "huber"  # robust loss of the fix factors: "huber", "cauchy"
     fix_gate_sigma: float = 8.0
     attitude_gate_arcsec: float = 120.0
     attitude_floor_arcsec: float = 0.3
@@ -293,8 +292,8 @@ class StarInertialEstimator:
             self._warn(f"fix at t={obs.t_ns} ns rejected: {math.hypot(d[0], d[1]):.0f} m from the prediction "
                        f"(gate {self.cfg.fix_gate_sigma} sigma)")
             return None
-        loss = (gtsam.noiseModel.mEstimator.Cauchy if self.cfg.fix_loss == "cauchy" else gtsam.noiseModel.mEstimator.Huber)
-        noise = gtsam.noiseModel.Robust.Create(loss.Create(self.cfg.huber_k), gtsam.noiseModel.Isotropic.Sigma(2, sig_h))
+        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber_k),
+                                               gtsam.noiseModel.Isotropic.Sigma(2, sig_h))
         return factors.linearised_fix(X(k), V(k), B(k), M(k), p0, E, J, v, b6, M_hat, noise)
 
     def _pos_sigma_h(self, k: int) -> float:
@@ -589,14 +588,20 @@ class StarInertialEstimator:
                 values, err = trial, err_trial
                 if max(np.max(np.abs(delta.at(X(k))[3:])) for k in range(0, n, max(1, n // 50))) < 0.5:
                     break
-        # marginals through iSAM2 (QR): the Bayes tree's own marginals use Cholesky, which throws here
-        isam = gtsam.ISAM2(_isam_params())
-        isam.update(graph, values)
+        # Marginals from a QR elimination at the final estimate: each variable's marginal is a
+        # conditional R (information R^T R). The Bayes tree's own marginalCovariance uses
+        # Cholesky, which throws here; a fresh iSAM2 for its marginals was 10x slower.
+        bayes_tree = graph.linearize(values).eliminateMultifrontal(ordering, gtsam.EliminateQR)
+
+        def marginal_cov(key: int) -> np.ndarray:
+            R_inv = np.linalg.inv(bayes_tree.marginalFactor(key, gtsam.EliminateQR).R())
+            return R_inv @ R_inv.T
+
         rows = []
         for k in range(n):
             pose = values.atPose3(X(k))
             R = pose.rotation().matrix()
-            cov = isam.marginalCovariance(X(k))
+            cov = marginal_cov(X(k))
             bias = values.atConstantBias(B(k))
             rows.append((self.t[k], np.asarray(pose.translation()), np.asarray(values.atVector(V(k))), R,
                          bias.accelerometer(), bias.gyroscope(), R @ cov[3:, 3:] @ R.T, self.frame_used[k]))
