@@ -89,6 +89,24 @@ def test_fusion_beats_single_fixes_and_is_consistent(flight, clean):
     assert np.all(np.diff(clean.online.t_ns) > 0)
 
 
+def test_transport_rate_in_place_of_fixes(flight):
+    """Ablation path: zenith changes 30 s apart instead of absolute fixes: used, finite, honest.
+
+    Four minutes are too short for either to say much from an unknown start
+    (tools/bench_fusion.py measures 30 minutes); the test asks that the factors
+    are built and that the estimate stays covered by its covariance.
+    """
+    log, t, obs = flight
+    att = _run(log, t, obs, cfg=FusionConfig(use_fixes=False))
+    tr = _run(log, t, obs, cfg=FusionConfig(use_fixes=False, use_transport_rate=True))
+    assert att.transport_factors == 0 and tr.transport_factors >= 0.2 * tr.frames_used
+    for res in (att, tr):
+        err = _horizontal_error_m(log, res.smoothed)
+        sig = np.sqrt(np.trace(res.smoothed.cov_position_ecef_m2, axis1=1, axis2=2))
+        print(np.sqrt(np.mean(err**2)), np.mean(err < 3 * sig))
+        assert np.all(np.isfinite(err)) and np.mean(err < 3 * sig) > 0.9
+
+
 def test_nan_imu_samples_are_dropped_with_a_warning(flight, clean, tmp_path):
     """NaN samples in /imu: the reader drops them (reported), the estimator coasts over the hole."""
     import io

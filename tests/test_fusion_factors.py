@@ -28,14 +28,21 @@ def _numeric_jacobians(factor, values: gtsam.Values, keys, eps=1e-6):
                     x = v.atRot3(key)
                     d = 3
                 except RuntimeError:
-                    x = np.asarray(v.atVector(key))
-                    d = len(x)
+                    try:
+                        b = v.atConstantBias(key)
+                        x, d = ("bias", np.r_[b.accelerometer(), b.gyroscope()]), 6
+                    except RuntimeError:
+                        x = np.asarray(v.atVector(key))
+                        d = len(x)
             J = np.zeros((len(base), d))
             for i in range(d):
                 delta = np.zeros(d)
                 delta[i] = eps
                 vv = gtsam.Values(values)
-                if isinstance(x, np.ndarray):
+                if isinstance(x, tuple):
+                    b = x[1] + delta
+                    vv.update(key, gtsam.imuBias.ConstantBias(b[:3], b[3:]))
+                elif isinstance(x, np.ndarray):
                     vv.update(key, x + delta)
                 else:
                     vv.update(key, x.retract(delta))
@@ -100,6 +107,38 @@ def test_baro_height_jacobian_and_value(pose):
     A = _analytic(f, vals)
     np.testing.assert_allclose(A[:, :6], Jn[0], atol=1e-5)  # finite-difference error at 1 mm steps
     np.testing.assert_allclose(A[:, 6:], Jn[1], atol=1e-9)
+
+
+def test_zenith_change_is_the_difference_of_two_fixes(pose):
+    """Transport-rate factor: value and Jacobians against numerical ones, and = fix(j) - fix(i) residuals."""
+    from starfusion.fusion.estimator import _FixMeasurement
+
+    rng = np.random.default_rng(5)
+    E = earth.ecef_R_enu(47.3, 8.5)[:, :2]
+    pose_j = gtsam.Pose3(gtsam.Rot3.Expmap(rng.standard_normal(3)), np.asarray(pose.translation()) + [900.0, -400.0, 30.0])
+    fixes = []
+    vals = gtsam.Values()
+    for n, ps in enumerate((pose, pose_j)):
+        J = rng.standard_normal((2, 12)) * np.r_[np.full(3, 2.0), np.full(6, 6e5), np.full(3, 6e6)]
+        v0, b0 = rng.standard_normal(3) * 50, rng.standard_normal(6) * 1e-3
+        M0 = gtsam.Rot3.Expmap(rng.standard_normal(3) * 1e-3).matrix()
+        fixes.append(_FixMeasurement(np.asarray(ps.translation()) + rng.standard_normal(3) * 100, E, J, v0, b0, M0, 50.0))
+        vals.insert(X(n), ps)
+        vals.insert(V(n), v0 + rng.standard_normal(3))
+        vals.insert(B(n), gtsam.imuBias.ConstantBias(b0[:3] + 1e-4, b0[3:] - 1e-5))
+        vals.insert(M(n), gtsam.Rot3(M0 @ gtsam.Rot3.Expmap([2e-5, -1e-5, 3e-5]).matrix()))
+    noise = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
+    f = factors.linearised_zenith_change((X(0), V(0), B(0), M(0)), (X(1), V(1), B(1), M(1)), fixes[0], fixes[1], E, noise)
+    single = [factors.linearised_fix(X(n), V(n), B(n), M(n), fm.p0, E, fm.J, fm.v0, fm.b0, fm.M0, noise)
+              for n, fm in enumerate(fixes)]
+    np.testing.assert_allclose(f.unwhitenedError(vals), single[1].unwhitenedError(vals) - single[0].unwhitenedError(vals),
+                               atol=1e-6)
+    keys = [X(0), V(0), B(0), M(0), X(1), V(1), B(1), M(1)]
+    A = _analytic(f, vals)
+    col = 0
+    for key, Jn in zip(keys, _numeric_jacobians(f, vals, keys, eps=1e-6)):
+        np.testing.assert_allclose(A[:, col:col + Jn.shape[1]], Jn, rtol=1e-4, atol=1e-3 * max(1.0, np.abs(Jn).max()))
+        col += Jn.shape[1]
 
 
 def _coast(truth, imu, n_s: int, position_dependent: bool) -> float:

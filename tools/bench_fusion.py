@@ -172,9 +172,12 @@ def scenario_30min(tmp, grade, seed, minutes, args):
     print(f"  known start: online {minutes * 60.0 / max(r.timing_s['estimate_s'], 1e-9):.0f}x real time; "
           f"batch smoothing {r.timing_s['smooth_s']:.1f} s")
     if args.ablation and grade == "tactical":
-        for label, cfg in [("loose (fix factors only)", FusionConfig(imu_grade=grade, coupling="loose")),
-                           ("tight, no fix factors", FusionConfig(imu_grade=grade, use_fixes=False))]:
-            r = fuse(log, stamps, obs, cfg)
+        tr = FusionConfig(imu_grade=grade, use_fixes=False, use_transport_rate=True)
+        for label, cfg, gnss in [("loose (fix factors only)", FusionConfig(imu_grade=grade, coupling="loose"), False),
+                                 ("tight, no fix factors", FusionConfig(imu_grade=grade, use_fixes=False), False),
+                                 ("tight, transport rate, no fixes", tr, False),
+                                 ("same, known start", tr, True)]:
+            r = fuse(log, stamps, obs, cfg, from_gnss=gnss)
             report_fusion(label, log, r)
     mis = np.degrees(res.mount_misalignment_rad) * 3600
     true_mis = np.degrees(np.asarray(log.truth.metadata["camera_misalignment_cam_rad"])) * 3600

@@ -30,6 +30,7 @@ channel, which stars and IMU alone cannot.
 
 from __future__ import annotations
 
+import bisect
 import math
 import time
 import warnings
@@ -59,6 +60,19 @@ from starfusion.fusion.preintegration import (  # noqa: F401 (re-exported)
 # O(n), a chain keeps it O(1).
 COUPLINGS = ("tight", "loose")
 STAR_FLOW_FLOOR_ARCSEC = (1.5, 1.5, 8.0)  # camera x, y, boresight
+
+
+@dataclass(frozen=True)
+class _FixMeasurement:
+    """A zenith fix linearised at an estimate: p_fix(v, b, M) ~ p0 + E J (v - v0, b - b0, Log(M0^T M))."""
+
+    p0: np.ndarray  # ECEF point of the fix
+    E: np.ndarray  # (3, 2) east, north at the fix
+    J: np.ndarray  # (2, 12) d(east, north) / d(velocity, accel bias, gyro bias, mount)
+    v0: np.ndarray
+    b0: np.ndarray
+    M0: np.ndarray
+    sigma_h: float  # white part, per horizontal axis (m)
 
 
 class FusionWarning(UserWarning):
@@ -98,6 +112,8 @@ class FusionConfig:
     coupling: str = "tight"  # "tight": attitude + fix factors; "loose": fix factors only
     use_fixes: bool = True
     use_star_flow: bool = True  # relative rotation between consecutive frames from their stars
+    use_transport_rate: bool = False  # displacement from the change of zenith (ablation; with use_fixes=False)
+    transport_rate_baseline_s: float = 30.0
     vehicle_accel_sigma_m_s2: float = 0.005  # smooth cruise; raise it for turbulence
     keyframe_interval_s: float = 1.0
     gravity_sigma_m_s2: float = 2e-4  # normal field vs the real one: anomalies, deflection ~5"
@@ -162,6 +178,7 @@ class FusionResult:
     fixes_rejected: int = 0
     attitudes_rejected: int = 0
     flows_used: int = 0
+    transport_factors: int = 0
 
 
 FrameSource = Callable[[int, np.ndarray | None], FrameObservation | None]
@@ -174,6 +191,12 @@ def _isam_params() -> gtsam.ISAM2Params:
     # an ECEF position need relinearising these smooth factors (it was O(n) per step).
     params.relinearizeSkip = 10
     params.setRelinearizeThreshold(1000.0)
+    # The online estimate is the newest state, which every update re-eliminates. Back-substitution
+    # into older states ("wildfire") would touch the whole track each step (each fix moves it a
+    # little): O(n) per step, measured 2.6x the cost of a 40-min flight. Older states keep the
+    # value they had when they were newest (their relinearisation is left to the smoother);
+    # measured: the same online and smoothed accuracy on the tuning flights.
+    params.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(1e3))
     return params
 
 
@@ -196,7 +219,10 @@ class StarInertialEstimator:
                               config.max_imu_gap_s, self._warn)
         self.baro = baro  # (t_ns, height_m, sigma_m) arrays or None
         self.graph = gtsam.NonlinearFactorGraph()  # everything, for the batch smoother
-        self.fix_factor_index: dict[int, int] = {}
+        self.fix_factor_index: dict[int, int] = {}  # keyframe -> index in self.graph (rebuilt when smoothing)
+        self.transport_factor_index: dict[int, int] = {}
+        self._fix_meas: dict[int, _FixMeasurement] = {}
+        self._gate_sigma_h: dict[int, float] = {}  # online position sigma each fix was gated with
         self.frames: dict[int, FrameObservation] = {}
         self.t: list[int] = []
         self.frame_used: list[bool] = []
@@ -253,15 +279,16 @@ class StarInertialEstimator:
         lat, lon = earth.latitude_longitude_of_direction(obs.ecef_R_cam @ up_cam)
         return earth.ecef_from_geodetic(lat, lon, h), g_mag, float(np.linalg.norm(w_eb))
 
-    def _fix_factor(self, k: int, obs: FrameObservation, R: np.ndarray, p: np.ndarray, v: np.ndarray, bias, M_hat: np.ndarray,
-                    gate: bool):
-        """Horizontal position factor from the frame's zenith, on (X, V, B, M).
+    def _fix_measurement(self, obs: FrameObservation, R: np.ndarray, p: np.ndarray, v: np.ndarray, bias,
+                         M_hat: np.ndarray) -> "_FixMeasurement | None":
+        """The frame's zenith fix linearised at the estimate (bias, velocity, mount): the measurement function.
 
         The vertical is the accelerometer's over the exposure minus the
         estimate's bias, Coriolis and centripetal (gyro x velocity) terms, so
-        the fix is a function of bias, velocity and mount: the factor carries
-        that dependence (Jacobians by finite differences at the estimate), and
-        the graph's uncertainty in them reaches the fix.
+        the fix is a function of bias, velocity and mount: J carries that
+        dependence (finite differences at the estimate). sigma_h: its white
+        part per horizontal axis (vehicle acceleration the correction misses,
+        accelerometer noise over the exposure, plate noise).
         """
         m = self._exposure_imu(obs)
         if m is None:
@@ -286,15 +313,61 @@ class StarInertialEstimator:
         sn = self.noise.accel_noise_m_s2_rt_hz / math.sqrt(max(obs.exposure_s, 0.05))
         plate = math.sqrt(max(np.trace(obs.attitude_cov_cam_rad2[:2, :2]) / 2.0, 0.0))
         sig_h = re * math.sqrt((sa / g_mag) ** 2 + (sn / g_mag) ** 2 + plate**2)
-        d = E.T @ (p0 - p)
-        if gate and math.hypot(d[0], d[1]) > self.cfg.fix_gate_sigma * math.hypot(sig_h, self._pos_sigma_h(k)):
-            self.fixes_rejected += 1
-            self._warn(f"fix at t={obs.t_ns} ns rejected: {math.hypot(d[0], d[1]):.0f} m from the prediction "
-                       f"(gate {self.cfg.fix_gate_sigma} sigma)")
+        return _FixMeasurement(p0, E, J, np.asarray(v, dtype=np.float64), b6, np.asarray(M_hat), sig_h)
+
+    def _fix_factor(self, k: int, obs: FrameObservation, R: np.ndarray, p: np.ndarray, v: np.ndarray, bias, M_hat: np.ndarray,
+                    gate: bool, gate_smoothed: bool = False):
+        """Horizontal position factor from the frame's zenith, on (X, V, B, M); Huber loss, gated when online.
+
+        gate_smoothed: a fix the online gate refused, retried with the same gate (the online
+        position sigma at its keyframe) against the current smoothed estimate instead of the
+        prediction it was refused by.
+        """
+        fm = self._fix_measurement(obs, R, p, v, bias, M_hat)
+        if fm is None:
             return None
+        if gate_smoothed:
+            d = fm.E.T @ (fm.p0 - p)
+            if math.hypot(d[0], d[1]) > self.cfg.fix_gate_sigma * math.hypot(fm.sigma_h, self._gate_sigma_h.get(k, 0.0)):
+                return None
+        elif gate:
+            d = fm.E.T @ (fm.p0 - p)
+            self._gate_sigma_h[k] = self._pos_sigma_h(k)
+            if math.hypot(d[0], d[1]) > self.cfg.fix_gate_sigma * math.hypot(fm.sigma_h, self._gate_sigma_h[k]):
+                self.fixes_rejected += 1
+                self._warn(f"fix at t={obs.t_ns} ns rejected: {math.hypot(d[0], d[1]):.0f} m from the prediction "
+                           f"(gate {self.cfg.fix_gate_sigma} sigma)")
+                return None
+        self._fix_meas[k] = fm
         noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber_k),
-                                               gtsam.noiseModel.Isotropic.Sigma(2, sig_h))
-        return factors.linearised_fix(X(k), V(k), B(k), M(k), p0, E, J, v, b6, M_hat, noise)
+                                               gtsam.noiseModel.Isotropic.Sigma(2, fm.sigma_h))
+        return factors.linearised_fix(X(k), V(k), B(k), M(k), fm.p0, fm.E, fm.J, fm.v0, fm.b0, fm.M0, noise)
+
+    def _transport_factor(self, k: int):
+        """Transport rate: the change of the zenith since the frame ``transport_rate_baseline_s`` earlier.
+
+        The horizontal displacement between the two frames from their zenith
+        fixes, whose body-fixed error (bias, mount) cancels up to the attitude
+        change between them (kept through both fixes' Jacobians). Its noise is
+        the two fixes' white parts. It uses the same accelerometer samples as
+        the fix factors, so it replaces them (``use_fixes=False``) rather than
+        adding to them.
+        """
+        fm = self._fix_meas.get(k)
+        if fm is None:
+            return None
+        # the latest fix at least the baseline before (keyframes are in time order)
+        j = bisect.bisect_right(self.t, self.t[k] - int(self.cfg.transport_rate_baseline_s * NS), 0, k) - 1
+        while j >= 0 and j not in self._fix_meas:
+            j -= 1
+        best = j if j >= 0 else None
+        if best is None or (self.t[k] - self.t[best]) / NS > 2 * self.cfg.transport_rate_baseline_s:
+            return None
+        fi = self._fix_meas[best]
+        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber_k),
+                                               gtsam.noiseModel.Isotropic.Sigma(2, math.hypot(fm.sigma_h, fi.sigma_h)))
+        return factors.linearised_zenith_change((X(best), V(best), B(best), M(best)), (X(k), V(k), B(k), M(k)), fi, fm,
+                                                fm.E, noise)
 
     def _pos_sigma_h(self, k: int) -> float:
         return self._last_sigma_h if hasattr(self, "_last_sigma_h") else self.cfg.initial_position_sigma_m
@@ -384,12 +457,17 @@ class StarInertialEstimator:
             if af is not None:
                 graph.add(af)
                 self.graph.add(af)
-        if self.cfg.use_fixes:
+        if self.cfg.use_fixes or self.cfg.use_transport_rate:
             ff = self._fix_factor(k, obs, R, p, v, bias, Mh, gate)
-            if ff is not None:
+            if ff is not None and self.cfg.use_fixes:
                 self.fix_factor_index[k] = self.graph.size()
                 graph.add(ff)
                 self.graph.add(ff)
+            tf = self._transport_factor(k) if ff is not None and self.cfg.use_transport_rate else None
+            if tf is not None:
+                self.transport_factor_index[k] = self.graph.size()
+                graph.add(tf)
+                self.graph.add(tf)
 
     def _add_baro(self, k: int, t_ns: int, graph) -> None:
         b = self._baro_near(t_ns)
@@ -537,17 +615,17 @@ class StarInertialEstimator:
         self.frames = {i: o for i, o in self.frames.items() if i < k}
         dropped = {X(k), V(k), B(k), M(k), Z(k), G(k - 1)}
         keep = gtsam.NonlinearFactorGraph()
-        index = {}
+        moved = {}
         for i in range(self.graph.size()):
             f = self.graph.at(i)
             if f is None or any(key in dropped for key in f.keys()):
                 continue
-            for kk, ii in self.fix_factor_index.items():
-                if ii == i:
-                    index[kk] = keep.size()
+            moved[i] = keep.size()
             keep.add(f)
         self.graph = keep
-        self.fix_factor_index = index
+        self.fix_factor_index = {kk: moved[i] for kk, i in self.fix_factor_index.items() if i in moved}
+        self.transport_factor_index = {kk: moved[i] for kk, i in self.transport_factor_index.items() if i in moved}
+        self._fix_meas = {kk: m for kk, m in self._fix_meas.items() if kk < k}
 
     def record_first(self) -> None:
         pose, v, bias, Mh, cov, cov_p = self._estimate(0)
@@ -567,6 +645,8 @@ class StarInertialEstimator:
             # the fixed-lag smoother has forgotten old states: start from the online estimates
             values = self._values_from_rows()
         else:
+            # each state as last solved online (a full linear solve at the online linearisation
+            # points, calculateBestEstimate, was measured a worse start after a km-scale shift)
             values = self.isam.calculateEstimate()
         n = len(self.t)
         # Gauss-Newton with QR (LM crawled here: its damping fights the weakly
@@ -574,7 +654,7 @@ class StarInertialEstimator:
         # pass's estimate; covariances from one iSAM2 (QR) on the final graph.
         bayes_tree = None
         for _ in range(max(1, self.cfg.smoothing_passes)):
-            graph = self._graph_with_fixes(values) if self.cfg.use_fixes else self.graph
+            graph = self._graph_with_fixes(values) if self._fix_meas else self.graph
             ordering = graph.orderingCOLAMD()
             err = graph.error(values)
             for _ in range(3):
@@ -609,17 +689,22 @@ class StarInertialEstimator:
                 float(values.atVector(Z(n - 1))[0]))
 
     def _graph_with_fixes(self, values) -> gtsam.NonlinearFactorGraph:
-        """The graph with every fix factor rebuilt at the current estimate (bias, velocity, attitude)."""
+        """The graph with every fix (and transport-rate) factor rebuilt at the current estimate."""
         out = gtsam.NonlinearFactorGraph()
-        fix_idx = set(self.fix_factor_index.values())
+        rebuilt = set(self.fix_factor_index.values()) | set(self.transport_factor_index.values())
         for i in range(self.graph.size()):
-            if i not in fix_idx:
+            if i not in rebuilt:
                 out.add(self.graph.at(i))
-        for k in self.fix_factor_index:
-            M_hat = values.atRot3(M(k)).matrix()
+        for k in sorted(self.frames if self.cfg.use_fixes else self._fix_meas):
             pose = values.atPose3(X(k))
+            online = k in self.fix_factor_index or not self.cfg.use_fixes
             f = self._fix_factor(k, self.frames[k], pose.rotation().matrix(), np.asarray(pose.translation()),
-                                 np.asarray(values.atVector(V(k))), values.atConstantBias(B(k)), M_hat, gate=False)
+                                 np.asarray(values.atVector(V(k))), values.atConstantBias(B(k)),
+                                 values.atRot3(M(k)).matrix(), gate=False, gate_smoothed=not online)
+            if f is not None and self.cfg.use_fixes:
+                out.add(f)
+        for k in self.transport_factor_index:
+            f = self._transport_factor(k)
             if f is not None:
                 out.add(f)
         return out
@@ -741,4 +826,4 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
         smoothed, mount, baro_off = est.smooth()
         timing["smooth_s"] = time.perf_counter() - t2
     return FusionResult(online, smoothed, mount, baro_off, tuple(est.warnings), timing, used, est.fixes_rejected,
-                        est.attitudes_rejected, est.flows_used)
+                        est.attitudes_rejected, est.flows_used, len(est.transport_factor_index))

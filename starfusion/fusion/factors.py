@@ -133,3 +133,37 @@ def linearised_fix(pose_key: int, vel_key: int, bias_key: int, mount_key: int, p
         return r
 
     return gtsam.CustomFactor(noise, [pose_key, vel_key, bias_key, mount_key], error)
+
+
+def linearised_zenith_change(keys_i: tuple[int, int, int, int], keys_j: tuple[int, int, int, int], fix_i, fix_j,
+                             E_h: np.ndarray, noise) -> gtsam.CustomFactor:
+    """Residual E_h^T ((p_j - p_i) - (p_fix_j - p_fix_i)): displacement from the change of zenith (transport rate).
+
+    keys_*: (pose, velocity, bias, mount) of the two keyframes; fix_*: their
+    linearised fixes (``estimator._FixMeasurement``: p0, J, v0, b0, M0). The
+    fixes' common body-fixed error cancels in the difference except where the
+    attitude changed between them, which the two Jacobians keep.
+    """
+    fixes = (fix_i, fix_j)
+    Ms_T = [np.asarray(f.M0).T.copy() for f in fixes]
+    d0 = E_h.T @ (fix_j.p0 - fix_i.p0)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
+        keys = this.keys()
+        r = -d0.copy()
+        for n, (sign, f) in enumerate(((-1.0, fix_i), (1.0, fix_j))):
+            pose = values.atPose3(keys[4 * n])
+            v = np.asarray(values.atVector(keys[4 * n + 1]))
+            bias = values.atConstantBias(keys[4 * n + 2])
+            b = np.r_[bias.accelerometer(), bias.gyroscope()]
+            dm = np.asarray(gtsam.Rot3.Logmap(gtsam.Rot3(Ms_T[n] @ values.atRot3(keys[4 * n + 3]).matrix())))
+            Jv, Jb, Jm = f.J[:, 0:3], f.J[:, 3:9], f.J[:, 9:12]
+            r += sign * (E_h.T @ np.asarray(pose.translation()) - Jv @ (v - f.v0) - Jb @ (b - f.b0) - Jm @ dm)
+            if H is not None:
+                H[4 * n] = sign * np.hstack((np.zeros((2, 3)), E_h.T @ pose.rotation().matrix()))
+                H[4 * n + 1] = -sign * Jv
+                H[4 * n + 2] = -sign * Jb
+                H[4 * n + 3] = -sign * Jm
+        return r
+
+    return gtsam.CustomFactor(noise, [*keys_i, *keys_j], error)
