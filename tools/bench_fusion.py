@@ -1,9 +1,10 @@
 """Fusion benchmark: star-inertial GTSAM estimates of simulated flights against their truth.
 
-    .venv/bin/python tools/bench_fusion.py            # all scenarios (~15 min on 2 cores)
+    .venv/bin/python tools/bench_fusion.py --ablation # all scenarios (~20 min, one core)
     .venv/bin/python tools/bench_fusion.py --quick    # 10-minute flights only (~2 min)
+    --only-short / --only-long / --only-rendered      # the 30-min flights / 2 h, 1 h and cloud gap / rendered frames
 
-Flights are simulated with seeds not used while tuning (tuning: 101, 8).
+Flights are simulated with seeds not used while tuning (tuning: 101, 8, 31).
 Long flights use modelled plate solutions (starfusion.fusion.plate_model):
 rendering and solving full frames runs at ~2x real time here. The model's
 noise and refusals are checked against rendered, solved frames of a flight in
@@ -366,6 +367,7 @@ def main(argv=None) -> int:
             scenario_30min(tmp, "consumer_mems", 2102, minutes, args)
         if not args.quick and not args.only_rendered and not args.only_short:
             scenario_long(tmp, 2103, 2.0, args)
+            scenario_long(tmp, 2106, 1.0, args)
             scenario_cloud(tmp, 2104, args)
         if (not args.skip_render and not args.only_long and not args.only_short) or args.only_rendered:
             scenario_rendered(tmp, 2105, args)

@@ -663,7 +663,9 @@ class StarInertialEstimator:
                 trial = values.retract(delta)
                 err_trial = graph.error(trial)
                 if not np.isfinite(err_trial) or err_trial > err:  # an undamped step that does not help: keep
-                    self._warn(f"smoothing: a Gauss-Newton step raised the cost ({err:.4g} -> {err_trial:.4g}); kept the previous estimate")
+                    if not err_trial <= err * (1.0 + 1e-4):  # not merely converged (equal to rounding)
+                        self._warn(f"smoothing: a Gauss-Newton step raised the cost ({err:.4g} -> {err_trial:.4g}); "
+                                   "kept the previous estimate")
                     break
                 values, err = trial, err_trial
                 if max(np.max(np.abs(delta.at(X(k))[3:])) for k in range(0, n, max(1, n // 50))) < 0.5:
