@@ -114,3 +114,32 @@ def test_killed_run_leaves_a_readable_file(rendered, monkeypatch, tmp_path):
     full = read_flight_log(out)
     assert full.metadata["starfusion_fusion.result"]["status"] == "complete"
     np.testing.assert_array_equal(log.trajectories["online"].t_ns, full.trajectories["online"].t_ns[:len(log.trajectories["online"])])
+
+
+def test_star_flow_in_fast_turns_does_not_drag_the_estimate(tmp_path):
+    """The demo's drone turning at 12 deg/s: smeared frames give biased flow, and the mount turns it
+    further; the flow factor's sigma carries both, so the flow may not make the estimate worse
+    (it did: 40 km smoothed with flow against 7 km without)."""
+    from pathlib import Path
+    import warnings
+
+    from starfusion.evaluate import evaluate_track
+    from starfusion.fusion import FusionConfig
+    from starfusion.fusion.flightlog_fusion import fuse_flight_log, write_fusion_output
+
+    d, path = tmp_path, tmp_path / "sample_flight.mcap"
+    config = Path(__file__).resolve().parents[1] / "datasets" / "sample_flight.json"
+    assert main(["simulate", "--config", str(config), "-o", str(path), "--workers", "2"]) == 0
+    log = read_flight_log(path)
+    rms = {}
+    for use in (True, False):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res, _ = fuse_flight_log(log, FusionConfig(use_star_flow=use))
+        out = d / f"flow_{use}.mcap"
+        write_fusion_output(out, res)
+        fused = read_flight_log(out)
+        rms[use] = evaluate_track(fused.trajectories["smoothed"], log.gnss).horizontal.rms_m
+        if use:
+            assert res.flows_used > 0
+    assert rms[True] < 1.2 * rms[False] + 200.0, rms

@@ -60,6 +60,7 @@ from starfusion.fusion.preintegration import (  # noqa: F401 (re-exported)
 # O(n), a chain keeps it O(1).
 COUPLINGS = ("tight", "loose")
 STAR_FLOW_FLOOR_ARCSEC = (1.5, 1.5, 8.0)  # camera x, y, boresight
+STAR_FLOW_SMEAR_FRACTION = 0.05  # of the rotation between frames, 1-sigma
 
 
 @dataclass(frozen=True)
@@ -601,10 +602,34 @@ class StarInertialEstimator:
         # do not average out between two frames); that floor is its honest sigma.
         floor = np.diag(np.radians(np.array(STAR_FLOW_FLOOR_ARCSEC) / 3600.0) ** 2)
         cov[:3, :3] = Rbc @ (sf.cov_rad2 + floor) @ Rbc.T
+        # The camera rotation reaches the body through the mount estimate: a mount error dm turns
+        # the body rotation by Rbc (I - D) dm (D: the camera's rotation between the frames), e.g.
+        # 0.3 deg x 12 deg of turn = 200". Its uncertainty goes into the factor, else a fast-turning
+        # vehicle's flow drags the mount (measured on the demo's drone: 40 km instead of 7).
+        D = sf.prev_R_cur
+        A = rel.T @ (Ri.T @ earth_turn @ Ri) @ Rbc @ (np.eye(3) - D)
+        cov[:3, :3] += A @ self._mount_cov(k - 1) @ A.T
+        # each frame's stamp is uncertain by frame_time_sigma_s: at rate w the rotation between two
+        # frames is off by w x (dt_k - dt_k-1), as in the attitude factor
+        angle = float(np.linalg.norm(gtsam.Rot3.Logmap(gtsam.Rot3(D))))
+        rate = angle / max(dt, 1e-3)
+        cov[:3, :3] += np.eye(3) * 2.0 * (self.cfg.frame_time_sigma_s * rate) ** 2
+        # smeared stars (fast rotation, frames the solver refused) give biased centroids: on the
+        # rendered drone flight of the demo the flow was off by up to 5 % of the rotation between
+        # frames (270" in a 1.5 deg step, against 8" of floor), so that much is added
+        cov[:3, :3] += np.eye(3) * (STAR_FLOW_SMEAR_FRACTION * angle) ** 2
         cov[3:, 3:] = np.eye(3) * 1e8  # translation: no information
         noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber_k),
                                                gtsam.noiseModel.Gaussian.Covariance(cov))
         return gtsam.BetweenFactorPose3(X(k - 1), X(k), gtsam.Pose3(gtsam.Rot3(rel), t_rel), noise)
+
+    def _mount_cov(self, k: int) -> np.ndarray:
+        """Marginal covariance of the mount misalignment M(k) (rad^2, camera side)."""
+        src = self.smoother if self.smoother is not None else self.isam
+        try:
+            return np.asarray(src.marginalCovariance(M(k)))
+        except RuntimeError:  # e.g. already marginalised by the fixed-lag smoother
+            return np.eye(3) * math.radians(self.cfg.mount_sigma_deg) ** 2
 
     def rollback(self) -> None:
         """Forget a keyframe whose update failed: its states and factors leave the batch graph."""
