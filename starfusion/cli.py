@@ -446,6 +446,7 @@ def _fusion_config(args, **kw):
 
 def _run_fusion_cmd(args, *, smooth: bool, estimators: tuple[str, ...], **kw) -> int:
     import signal
+    import threading
 
     from starfusion.flightlog import read_flight_log
     from starfusion.fusion.flightlog_fusion import FusionOutput, fuse_flight_log, fusion_summary
@@ -457,8 +458,9 @@ def _run_fusion_cmd(args, *, smooth: bool, estimators: tuple[str, ...], **kw) ->
     def terminate(signum, frame):  # SIGTERM ends the run like Ctrl-C: the output is closed, not cut
         raise KeyboardInterrupt
 
-    previous = signal.signal(signal.SIGTERM, terminate)
     out = FusionOutput(args.output, source=args.log, config=cfg, estimators=estimators)
+    main_thread = threading.current_thread() is threading.main_thread()  # signals can only be set there
+    previous = signal.signal(signal.SIGTERM, terminate) if main_thread else None
     try:
         result, fixes = fuse_flight_log(log, cfg, smooth=smooth, start_from_gnss=args.start_from_gnss, progress=progress,
                                         on_state=out.online_state)
@@ -474,7 +476,8 @@ def _run_fusion_cmd(args, *, smooth: bool, estimators: tuple[str, ...], **kw) ->
             Path(args.output).unlink(missing_ok=True)
         raise
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
     refused = [f for f in fixes if f is not None and not f.ok]
     rows = ", ".join(f"{n} {name}" for name, n in out.written.items())
     print(f"wrote {args.output}: {rows} states; {fusion_summary(result)}; {len(refused)} frames refused")

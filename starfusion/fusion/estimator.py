@@ -676,7 +676,7 @@ class StarInertialEstimator:
         n = len(self.t)
         # Gauss-Newton with QR (LM crawled here: its damping fights the weakly
         # observable bias/position mode); the fix factors are rebuilt at each
-        # pass's estimate; covariances from one iSAM2 (QR) on the final graph.
+        # pass's estimate; covariances from the final QR elimination (below).
         bayes_tree = None
         for _ in range(max(1, self.cfg.smoothing_passes)):
             graph = self._graph_with_fixes(values) if self._fix_meas else self.graph
