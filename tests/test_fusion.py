@@ -186,6 +186,8 @@ def test_config_validation():
         FusionConfig(coupling="sideways")
     with pytest.raises(InputError, match="vehicle_accel_sigma"):
         FusionConfig(vehicle_accel_sigma_m_s2=-1.0)
+    with pytest.raises(InputError, match="transport_rate_baseline_s"):
+        FusionConfig(transport_rate_baseline_s=0.0)
     assert math.isfinite(FusionConfig().huber_k)
     assert isinstance(FrameObservation(0, np.eye(3), np.eye(3)).exposure_s, float)
 

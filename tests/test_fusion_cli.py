@@ -51,6 +51,12 @@ def test_run_online_with_fixed_lag_and_gnss_start(rendered, capsys):
     assert summary["trajectory_online"]["horizontal_m"]["max_m"] < 500
 
 
+def test_unwritable_output_is_a_clear_error(rendered, capsys):
+    d, path = rendered
+    assert main(["run", str(path), "-o", str(d / "no_such_folder" / "out.mcap")]) == 2
+    assert "pass a path in an existing, writable folder" in capsys.readouterr().err
+
+
 def test_smooth_refuses_a_log_without_frames(tmp_path, capsys):
     path = tmp_path / "noframes.mcap"
     assert main(["simulate", "-o", str(path), "--duration-s", "5", "--frame-rate-hz", "0"]) == 0

@@ -193,7 +193,8 @@ class FlightLogWriter:
             try:
                 self._out: Any = _Sink(open(path, "wb", buffering=0))
             except OSError as exc:
-                raise InputError(f"cannot create flight log {path}: {exc.strerror}") from exc
+                raise InputError(f"cannot create flight log {path}: {exc.strerror}; pass a path in an existing, "
+                                 "writable folder") from exc
             self.name = str(path)
         else:
             self._out = target

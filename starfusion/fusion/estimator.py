@@ -141,7 +141,7 @@ class FusionConfig:
         if self.coupling not in COUPLINGS:
             raise InputError(f"coupling {self.coupling!r}: pass one of {', '.join(COUPLINGS)}")
         for name in ("vehicle_accel_sigma_m_s2", "keyframe_interval_s", "gravity_sigma_m_s2", "baro_sigma_m",
-                     "initial_position_sigma_m", "initial_velocity_sigma_m_s", "huber_k"):
+                     "initial_position_sigma_m", "initial_velocity_sigma_m_s", "huber_k", "transport_rate_baseline_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise InputError(f"FusionConfig.{name}={v!r}: pass a positive number")
@@ -327,17 +327,15 @@ class StarInertialEstimator:
         fm = self._fix_measurement(obs, R, p, v, bias, M_hat)
         if fm is None:
             return None
-        if gate_smoothed:
-            d = fm.E.T @ (fm.p0 - p)
-            if math.hypot(d[0], d[1]) > self.cfg.fix_gate_sigma * math.hypot(fm.sigma_h, self._gate_sigma_h.get(k, 0.0)):
-                return None
-        elif gate:
-            d = fm.E.T @ (fm.p0 - p)
-            self._gate_sigma_h[k] = self._pos_sigma_h(k)
-            if math.hypot(d[0], d[1]) > self.cfg.fix_gate_sigma * math.hypot(fm.sigma_h, self._gate_sigma_h[k]):
-                self.fixes_rejected += 1
-                self._warn(f"fix at t={obs.t_ns} ns rejected: {math.hypot(d[0], d[1]):.0f} m from the prediction "
-                           f"(gate {self.cfg.fix_gate_sigma} sigma)")
+        if gate or gate_smoothed:
+            offset_m = float(np.linalg.norm(fm.E.T @ (fm.p0 - p)))
+            if gate:
+                self._gate_sigma_h[k] = self._pos_sigma_h(k)
+            if offset_m > self.cfg.fix_gate_sigma * math.hypot(fm.sigma_h, self._gate_sigma_h.get(k, 0.0)):
+                if gate:
+                    self.fixes_rejected += 1
+                    self._warn(f"fix at t={obs.t_ns} ns rejected: {offset_m:.0f} m from the prediction "
+                               f"(gate {self.cfg.fix_gate_sigma} sigma)")
                 return None
         self._fix_meas[k] = fm
         noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber_k),
