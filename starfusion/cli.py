@@ -432,6 +432,9 @@ def _fusion_args(p) -> None:
     p.add_argument("--vehicle-accel-sigma", type=float, default=0.005,
                    help="1-sigma (m/s^2) of vehicle acceleration the fix's correction does not model (more in turbulence)")
     p.add_argument("--keyframe-interval-s", type=float, default=1.0, help="state spacing across frame gaps")
+    p.add_argument("--bias-model", choices=("random_walk", "gauss_markov"), default="random_walk",
+                   help="IMU bias in-run: random walk (default), or Gauss-Markov about an estimated turn-on bias "
+                        "(measured better for consumer MEMS, worse for tactical: docs/fusion.md)")
     p.add_argument("--start-from-gnss", action="store_true",
                    help="start from /gps/fix at the first frame (GNSS lost after that); default: unknown start")
 
@@ -441,7 +444,7 @@ def _fusion_config(args, **kw):
 
     return FusionConfig(imu_grade=args.imu_grade, coupling=args.coupling,
                         vehicle_accel_sigma_m_s2=args.vehicle_accel_sigma,
-                        keyframe_interval_s=args.keyframe_interval_s, **kw)
+                        keyframe_interval_s=args.keyframe_interval_s, bias_model=args.bias_model, **kw)
 
 
 def _run_fusion_cmd(args, *, smooth: bool, estimators: tuple[str, ...], **kw) -> int:

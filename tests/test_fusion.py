@@ -107,6 +107,27 @@ def test_transport_rate_in_place_of_fixes(flight):
         assert np.all(np.isfinite(err)) and np.mean(err < 3 * sig) > 0.9
 
 
+def test_gauss_markov_bias_model(flight, clean):
+    """The bias as a Gauss-Markov process about an estimated turn-on bias: finite, covered, held.
+
+    Four minutes say little about which model is more accurate (tools/bench_fusion.py
+    measures 30 minutes); the test asks for a consistent estimate whose in-run
+    bias stays near the turn-on value it estimates.
+    """
+    log, t, obs = flight
+    res = _run(log, t, obs, cfg=FusionConfig(bias_model="gauss_markov"))
+    for traj in (res.online, res.smoothed):
+        err = _horizontal_error_m(log, traj)
+        sig = np.sqrt(np.trace(traj.cov_position_ecef_m2, axis1=1, axis2=2))
+        assert np.all(np.isfinite(err)) and np.mean(err < 3 * sig) > 0.9
+    # held to its turn-on value, the accelerometer bias estimate moves less than the random walk's
+    # (measured 17 vs 33 ug over the 4 minutes)
+    spread_gm = np.ptp(res.smoothed.accel_bias_m_s2, axis=0)
+    spread_rw = np.ptp(clean.smoothed.accel_bias_m_s2, axis=0)
+    assert np.max(spread_gm) < np.max(spread_rw), (spread_gm, spread_rw)
+    assert len(res.smoothed) == len(clean.smoothed)
+
+
 def test_nan_imu_samples_are_dropped_with_a_warning(flight, clean, tmp_path):
     """NaN samples in /imu: the reader drops them (reported), the estimator coasts over the hole."""
     import io
@@ -188,6 +209,8 @@ def test_config_validation():
         FusionConfig(vehicle_accel_sigma_m_s2=-1.0)
     with pytest.raises(InputError, match="transport_rate_baseline_s"):
         FusionConfig(transport_rate_baseline_s=0.0)
+    with pytest.raises(InputError, match="bias_model"):
+        FusionConfig(bias_model="constant")
     assert math.isfinite(FusionConfig().huber_k)
     assert isinstance(FrameObservation(0, np.eye(3), np.eye(3)).exposure_s, float)
 

@@ -42,7 +42,8 @@ def test_smooth_writes_both_estimators_with_covariances(rendered, capsys):
 def test_run_online_with_fixed_lag_and_gnss_start(rendered, capsys):
     d, path = rendered
     out = d / "online.mcap"
-    assert main(["run", str(path), "-o", str(out), "--fixed-lag-s", "10", "--start-from-gnss"]) == 0
+    assert main(["run", str(path), "-o", str(out), "--fixed-lag-s", "10", "--start-from-gnss",
+                 "--bias-model", "gauss_markov"]) == 0
     log = read_flight_log(out)
     assert set(log.trajectories) == {"online"}
     assert main(["evaluate", str(out), "--truth", str(path), "--json"]) == 0

@@ -204,3 +204,52 @@ def test_gravity_vector_factor_applies_centrifugal_and_coriolis():
     r = fac.unwhitenedError(vals)
     assert np.max(np.abs(r[3:9])) < 5e-5  # m, m/s over 1 s (second-order terms of the Earth's rotation)
     assert math.isfinite(float(fac.error(vals)))
+
+
+def _chain_covariance(sigma: float, tau_s: float, dt_s: float, n: int, pulls: bool) -> np.ndarray:
+    """Covariance of a scalar bias chain (its mean known): random walk q dt (the IMU factor's) plus the pulls."""
+    from starfusion.fusion.preintegration import gauss_markov_pull_scale
+
+    q = 2.0 * sigma**2 / tau_s
+    info = np.zeros((n, n))
+    for k in range(1, n):
+        a = np.zeros(n)
+        a[k], a[k - 1] = 1.0, -1.0
+        info += np.outer(a, a) / (q * dt_s)
+    if pulls:
+        for k in range(n):
+            info[k, k] += 1.0 / (sigma * gauss_markov_pull_scale(dt_s, tau_s, first=(k == 0))) ** 2
+    else:
+        info[0, 0] += 1.0 / sigma**2  # the start as the GM's stationary spread
+    return np.linalg.inv(info)
+
+
+def test_gauss_markov_pull_gives_the_stationary_process():
+    """Random walk + pulls = the first-order Gauss-Markov process: bounded variance, exp(-lag/tau) correlation.
+
+    Against the exact process (variance sigma^2, correlation exp(-lag/tau)); the
+    random walk alone (the "random_walk" bias model) grows as 2 sigma^2 t / tau.
+    """
+    sigma, tau, dt, n = 50e-6 * 9.8, 100.0, 1.0, 800
+    cov = _chain_covariance(sigma, tau, dt, n, pulls=True)
+    var = np.diag(cov) / sigma**2
+    body = var[: n - int(3 * tau / dt)]
+    assert np.all(np.abs(body - 1.0) < 0.03), (body.min(), body.max())
+    # the newest keyframe has the interior pull, not the exact end's (information cannot be taken
+    # back from iSAM2 when the next keyframe comes): up to 2 sigma^2 at the head of the chain
+    assert 1.0 <= var[-1] < 2.05
+    mid = n // 2
+    for lag in (10, 100, 300):
+        rho = cov[mid, mid + lag] / math.sqrt(cov[mid, mid] * cov[mid + lag, mid + lag])
+        assert abs(rho - math.exp(-lag * dt / tau)) < 0.02, (lag, rho)
+    rw = np.diag(_chain_covariance(sigma, tau, dt, n, pulls=False)) / sigma**2
+    assert rw[-1] > 10.0  # unbounded: ~2 t / tau
+
+
+def test_bias_models_from_the_grade():
+    rw = ImuNoise.from_grade("consumer_mems")
+    gm = ImuNoise.from_grade("consumer_mems", "gauss_markov")
+    assert rw.bias_correlation_time_s == 0.0 and gm.bias_correlation_time_s == 100.0
+    # the random-walk model widens its walk for the 0.5 % scale factor; the GM model only per tilting axis
+    assert gm.accel_bias_rw_m_s2_rt_s < rw.accel_bias_rw_m_s2_rt_s
+    assert gm.accel_bias_rw_axis_m_s2_rt_s[2] > gm.accel_bias_rw_axis_m_s2_rt_s[0] > 0.0

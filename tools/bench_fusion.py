@@ -172,6 +172,12 @@ def scenario_30min(tmp, grade, seed, minutes, args):
     report_fusion("known start (GNSS, then denied)", log, r)
     print(f"  known start: online {minutes * 60.0 / max(r.timing_s['estimate_s'], 1e-9):.0f}x real time; "
           f"batch smoothing {r.timing_s['smooth_s']:.1f} s")
+    if grade == "consumer_mems" or args.ablation:
+        # the in-run bias as a Gauss-Markov process about an estimated turn-on bias (bounded) instead of
+        # a random walk (unbounded): docs/fusion.md
+        for gnss in (False, True):
+            r = fuse(log, stamps, obs, FusionConfig(imu_grade=grade, bias_model="gauss_markov"), from_gnss=gnss)
+            report_fusion("Gauss-Markov bias" + (", known start" if gnss else ""), log, r)
     if args.ablation and grade == "tactical":
         tr = FusionConfig(imu_grade=grade, use_fixes=False, use_transport_rate=True)
         for label, cfg, gnss in [("loose (fix factors only)", FusionConfig(imu_grade=grade, coupling="loose"), False),

@@ -6,7 +6,9 @@ gravitation ``G`` acting over the following IMU interval. Between keyframes a
 ``CombinedImuFactorWithGravityVector`` (preintegration, bias random walk,
 Coriolis and centrifugal terms of the rotating Earth) with ``G`` tied to the
 WGS84 normal gravitation at the pose (``factors.gravity_link``), so gravity
-follows the position and its gradient is in the Jacobians.
+follows the position and its gradient is in the Jacobians. With
+``bias_model="gauss_markov"`` a chain ``C`` (the turn-on bias) and a pull
+B - C per keyframe make the in-run bias a Gauss-Markov process (docs/fusion.md).
 
 What each frame adds:
 - ``fix`` factor (position): the zenith among the stars, with the vertical
@@ -39,7 +41,7 @@ from typing import Callable, Sequence
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, G, M, V, X, Z
+from gtsam.symbol_shorthand import B, C, G, M, V, X, Z
 
 from starfusion import earth
 from starfusion.errors import InputError
@@ -50,6 +52,7 @@ from starfusion.fusion.preintegration import (  # noqa: F401 (re-exported)
     _imu_params,
     _ImuCursor,
     _interval_params,
+    gauss_markov_pull_scale,
     keyframe_times,
     predict_state,
 )
@@ -59,6 +62,11 @@ from starfusion.fusion.preintegration import (  # noqa: F401 (re-exported)
 # global variables: a variable tied to every keyframe makes each iSAM2 update
 # O(n), a chain keeps it O(1).
 COUPLINGS = ("tight", "loose")
+BIAS_MODELS = ("random_walk", "gauss_markov")
+# the turn-on bias C's walk, per sqrt(correlation time), in GM sigmas: a chain for O(1) updates;
+# 1e-3 (constant in effect) was measured to make the online estimate diverge from an unknown start
+# (whitened Jacobians ~1e8 against a 30 km position prior)
+BIAS_MEAN_WALK = 0.3
 STAR_FLOW_FLOOR_ARCSEC = (1.5, 1.5, 8.0)  # camera x, y, boresight
 STAR_FLOW_SMEAR_FRACTION = 0.05  # of the rotation between frames, 1-sigma
 
@@ -116,6 +124,9 @@ class FusionConfig:
     use_transport_rate: bool = False  # displacement from the change of zenith (ablation; with use_fixes=False)
     transport_rate_baseline_s: float = 30.0
     vehicle_accel_sigma_m_s2: float = 0.005  # smooth cruise; raise it for turbulence
+    # "random_walk": IMU bias as a random walk (widened for scale-factor errors); "gauss_markov":
+    # the datasheet's bias instability as a Gauss-Markov process about an estimated turn-on bias
+    bias_model: str = "random_walk"
     keyframe_interval_s: float = 1.0
     gravity_sigma_m_s2: float = 2e-4  # normal field vs the real one: anomalies, deflection ~5"
     baro_sigma_m: float = 1.0
@@ -140,6 +151,8 @@ class FusionConfig:
     def __post_init__(self) -> None:
         if self.coupling not in COUPLINGS:
             raise InputError(f"coupling {self.coupling!r}: pass one of {', '.join(COUPLINGS)}")
+        if self.bias_model not in BIAS_MODELS:
+            raise InputError(f"bias_model {self.bias_model!r}: pass one of {', '.join(BIAS_MODELS)}")
         for name in ("vehicle_accel_sigma_m_s2", "keyframe_interval_s", "gravity_sigma_m_s2", "baro_sigma_m",
                      "initial_position_sigma_m", "initial_velocity_sigma_m_s", "huber_k", "transport_rate_baseline_s"):
             v = getattr(self, name)
@@ -211,7 +224,7 @@ class StarInertialEstimator:
 
     def __init__(self, config: FusionConfig, imu, body_R_cam_nominal: np.ndarray, *, baro=None):
         self.cfg = config
-        self.noise = ImuNoise.from_grade(config.imu_grade)
+        self.noise = ImuNoise.from_grade(config.imu_grade, config.bias_model)
         self.params = _imu_params(self.noise)
         self.R_bc0 = np.asarray(body_R_cam_nominal, dtype=np.float64)
         self.warnings: list[str] = []
@@ -385,6 +398,31 @@ class StarInertialEstimator:
                                                gtsam.noiseModel.Gaussian.Covariance(cov))
         return factors.camera_attitude(X(k), M(k), obs.ecef_R_cam, self.R_bc0, noise)
 
+    # -- the bias model --------------------------------------------------------------
+
+    @property
+    def _gauss_markov(self) -> bool:
+        nb = self.noise
+        return nb.bias_correlation_time_s > 0 and nb.accel_bias_gm_sigma_m_s2 > 0 and nb.gyro_bias_gm_sigma_rad_s > 0
+
+    def _bias_pull(self, k: int, dt_s: float | None):
+        """B(k) - C(k): the Gauss-Markov bias's pull towards its turn-on value C (dt_s None: first keyframe).
+
+        Without it the bias wanders without bound, and the position with it along the
+        Schuler-like mode fixes and IMU cannot tell apart (1 mg of bias ~ 6 km of fix).
+        """
+        nb = self.noise
+        scale = gauss_markov_pull_scale(dt_s or self.cfg.keyframe_interval_s, nb.bias_correlation_time_s, dt_s is None)
+        sig = np.r_[np.full(3, nb.accel_bias_gm_sigma_m_s2), np.full(3, nb.gyro_bias_gm_sigma_rad_s)] * scale
+        return gtsam.BetweenFactorConstantBias(C(k), B(k), gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Diagonal.Sigmas(sig))
+
+    def _bias_mean_link(self, k: int, dt_s: float):
+        """C(k-1) -> C(k): the turn-on bias, constant but for a slow walk that keeps it a chain."""
+        nb = self.noise
+        sig = BIAS_MEAN_WALK * np.r_[np.full(3, nb.accel_bias_gm_sigma_m_s2), np.full(3, nb.gyro_bias_gm_sigma_rad_s)] \
+            * math.sqrt(dt_s / nb.bias_correlation_time_s)
+        return gtsam.BetweenFactorConstantBias(C(k - 1), C(k), gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Diagonal.Sigmas(sig))
+
     # -- the incremental pass --------------------------------------------------------
 
     def initialise(self, t_ns: int, obs: FrameObservation, known: "KnownState | None" = None) -> bool:
@@ -428,8 +466,15 @@ class StarInertialEstimator:
         graph.add(gtsam.PriorFactorPose3(X(0), pose, gtsam.noiseModel.Gaussian.Covariance(cov6)))
         graph.add(gtsam.PriorFactorVector(V(0), v0, gtsam.noiseModel.Isotropic.Sigma(3, sv)))
         nb = self.noise
-        graph.add(gtsam.PriorFactorConstantBias(B(0), zero_bias, gtsam.noiseModel.Diagonal.Sigmas(
-            np.r_[np.full(3, nb.accel_turn_on_sigma_m_s2), np.full(3, nb.gyro_turn_on_sigma_rad_s)])))
+        turn_on = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, nb.accel_turn_on_sigma_m_s2), np.full(3, nb.gyro_turn_on_sigma_rad_s)])
+        stamps = {X(0): t_ns, V(0): t_ns, B(0): t_ns, M(0): t_ns, Z(0): t_ns}
+        if self._gauss_markov:
+            values.insert(C(0), zero_bias)
+            graph.add(gtsam.PriorFactorConstantBias(C(0), zero_bias, turn_on))
+            graph.add(self._bias_pull(0, None))
+            stamps[C(0)] = t_ns
+        else:
+            graph.add(gtsam.PriorFactorConstantBias(B(0), zero_bias, turn_on))
         graph.add(gtsam.PriorFactorRot3(M(0), gtsam.Rot3(), gtsam.noiseModel.Isotropic.Sigma(3, math.radians(self.cfg.mount_sigma_deg))))
         graph.add(gtsam.PriorFactorVector(Z(0), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, self.cfg.baro_offset_sigma_m)))
         for i in range(graph.size()):
@@ -440,10 +485,10 @@ class StarInertialEstimator:
         self.t = [t_ns]
         self.frames[0] = obs
         self.frame_used = [True]
-        self.current = dict(pose=pose, v=v0, bias=zero_bias, M=np.eye(3))
+        self.current = dict(pose=pose, v=v0, bias=zero_bias, M=np.eye(3), c=zero_bias)
         self._add_frame_factors(0, obs, graph, values, gate=False)
         self._add_baro(0, t_ns, graph)
-        self._update(graph, values, {X(0): t_ns, V(0): t_ns, B(0): t_ns, M(0): t_ns, Z(0): t_ns})
+        self._update(graph, values, stamps)
         return True
 
     def _add_frame_factors(self, k: int, obs: FrameObservation, graph, values, gate: bool) -> None:
@@ -540,7 +585,13 @@ class StarInertialEstimator:
             3, math.radians(self.cfg.mount_rw_arcsec_rt_s / 3600.0) * math.sqrt(dt_s))))
         graph.add(gtsam.BetweenFactorVector(Z(k - 1), Z(k), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(
             1, self.cfg.baro_drift_m_rt_s * math.sqrt(dt_s))))
-        for i in (graph.size() - 2, graph.size() - 1):
+        stamps = {X(k): t_ns, V(k): t_ns, B(k): t_ns, G(k - 1): t_prev, M(k): t_ns, Z(k): t_ns}
+        if self._gauss_markov:
+            values.insert(C(k), cur["c"])
+            graph.add(self._bias_mean_link(k, dt_s))
+            graph.add(self._bias_pull(k, dt_s))
+            stamps[C(k)] = t_ns
+        for i in range(graph.size()):
             self.graph.add(graph.at(i))
         imu_f = gtsam.CombinedImuFactorWithGravityVector(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), G(k - 1), pim)
         link = factors.gravity_link(X(k - 1), G(k - 1), self.cfg.gravity_sigma_m_s2)
@@ -549,7 +600,7 @@ class StarInertialEstimator:
             self.graph.add(f)
         self.t.append(t_ns)
         self.frame_used.append(obs is not None)
-        self.current = dict(pose=pose_j, v=v_j, bias=cur["bias"], M=cur["M"], z=cur.get("z", 0.0))
+        self.current = dict(pose=pose_j, v=v_j, bias=cur["bias"], M=cur["M"], z=cur.get("z", 0.0), c=cur["c"])
         if obs is not None:
             self.frames[k] = obs
             self._add_frame_factors(k, obs, graph, values, gate=True)
@@ -563,7 +614,7 @@ class StarInertialEstimator:
                 self.flows_used += 1
         self._add_baro(k, t_ns, graph)
         # a failure here (RuntimeError from GTSAM) is handled by run_fusion: rollback, warning, estimate kept
-        self._update(graph, values, {X(k): t_ns, V(k): t_ns, B(k): t_ns, G(k - 1): t_prev, M(k): t_ns, Z(k): t_ns})
+        self._update(graph, values, stamps)
         pose, v, bias, Mh, cov, cov_p = self._estimate(k)
         if not (np.all(np.isfinite(np.asarray(pose.translation()))) and np.all(np.isfinite(cov_p))):
             raise InputError("non-finite estimate")
@@ -574,9 +625,10 @@ class StarInertialEstimator:
         ce = E.T @ cov_p @ E
         self._last_sigma_h = math.sqrt(max(ce[0, 0] + ce[1, 1], 0.0))
         z = self._baro_offset(k)
-        self.current = dict(pose=pose, v=v, bias=bias, M=Mh, z=z)
+        c = self._bias_mean(k)
+        self.current = dict(pose=pose, v=v, bias=bias, M=Mh, z=z, c=c)
         self.online_rows.append((t_ns, np.asarray(pose.translation()), v, pose.rotation().matrix(), bias.accelerometer(),
-                                 bias.gyroscope(), cov_p, obs is not None, Mh, z))
+                                 bias.gyroscope(), cov_p, obs is not None, Mh, z, c))
 
     def _cam_delta(self, pim, cur) -> np.ndarray:
         """Gyro-predicted inertial rotation camera(k-1) <- camera(k)."""
@@ -636,7 +688,7 @@ class StarInertialEstimator:
             return
         del self.t[k:], self.frame_used[k:], self.frame_index[k:]
         self.frames = {i: o for i, o in self.frames.items() if i < k}
-        dropped = {X(k), V(k), B(k), M(k), Z(k), G(k - 1)}
+        dropped = {X(k), V(k), B(k), M(k), Z(k), G(k - 1), C(k)}
         keep = gtsam.NonlinearFactorGraph()
         moved = {}
         for i in range(self.graph.size()):
@@ -653,9 +705,10 @@ class StarInertialEstimator:
     def record_first(self) -> None:
         pose, v, bias, Mh, cov, cov_p = self._estimate(0)
         z = self._baro_offset(0)
-        self.current = dict(pose=pose, v=v, bias=bias, M=Mh, z=z)
+        c = self._bias_mean(0)
+        self.current = dict(pose=pose, v=v, bias=bias, M=Mh, z=z, c=c)
         self.online_rows.insert(0, (self.t[0], np.asarray(pose.translation()), v, pose.rotation().matrix(),
-                                    bias.accelerometer(), bias.gyroscope(), cov_p, True, Mh, z))
+                                    bias.accelerometer(), bias.gyroscope(), cov_p, True, Mh, z, c))
 
     def online_trajectory(self) -> Trajectory:
         return _rows_to_trajectory("online", self.online_rows)
@@ -745,11 +798,19 @@ class StarInertialEstimator:
                 values.insert(G(k), factors.gravitation_and_gradient(np.asarray(p))[0])
             values.insert(M(k), gtsam.Rot3(row[8]))
             values.insert(Z(k), np.array([row[9]]))
+            if self._gauss_markov:
+                values.insert(C(k), row[10])
         return values
 
     def _baro_offset(self, k: int) -> float:
         src = self.smoother if self.smoother is not None else self.isam
         return float(src.calculateEstimateVector(Z(k))[0])
+
+    def _bias_mean(self, k: int):
+        if not self._gauss_markov:
+            return gtsam.imuBias.ConstantBias()
+        src = self.smoother if self.smoother is not None else self.isam
+        return src.calculateEstimateConstantBias(C(k))
 
 
 def _mount_rotvec(M: np.ndarray) -> np.ndarray:

@@ -33,26 +33,64 @@ class ImuNoise:
     # manoeuvre that a constant bias cannot follow
     accel_scale_error: float = 0.0
     gyro_scale_error: float = 0.0
+    # extra accelerometer bias walk per body axis (added in quadrature)
+    accel_bias_rw_axis_m_s2_rt_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # in-run bias instability as a first-order Gauss-Markov process about the
+    # turn-on bias: 1-sigma and correlation time (0: the random walk alone)
+    accel_bias_gm_sigma_m_s2: float = 0.0
+    gyro_bias_gm_sigma_rad_s: float = 0.0
+    bias_correlation_time_s: float = 0.0
 
     @classmethod
-    def from_grade(cls, grade: str) -> "ImuNoise":
+    def from_grade(cls, grade: str, bias_model: str = "random_walk") -> "ImuNoise":
+        """Noise of a datasheet grade. bias_model "random_walk": the in-run bias as a random walk of
+        the Gauss-Markov's short-term growth, widened for scale-factor and axis errors in manoeuvres;
+        "gauss_markov": the same walk held to the turn-on value by the estimator's pull (bounded)."""
         from starfusion.sim.imu import imu_grade
 
         g = imu_grade(grade)
         tau = g.bias_correlation_time_s
         # Gauss-Markov bias (sigma, tau) as a random walk of the same short-term growth: q = 2 sigma^2 / tau.
         # Scale factor and axis misalignment act as extra bias in manoeuvres: folded in at 1 g.
-        sf_acc = 9.81 * (g.accel_scale_factor_ppm * 1e-6 + math.radians(g.axis_misalignment_deg))
+        mis = math.radians(g.axis_misalignment_deg)
+        sf_acc = 9.81 * (g.accel_scale_factor_ppm * 1e-6 + mis)
+        q_gm = 2.0 * g.accel_bias_instability_m_s2**2 / tau
+        gm = bias_model == "gauss_markov"
+        if gm:
+            # only what tilts the vertical per axis: misalignment on x/y, scale factor on z (along gravity)
+            axis = 0.02 * 9.81 * np.array([mis, mis, g.accel_scale_factor_ppm * 1e-6 + mis]) / math.sqrt(60.0)
+            q_iso = q_gm
+        else:
+            axis = np.zeros(3)
+            q_iso = q_gm + (0.02 * sf_acc) ** 2 / 60.0
         return cls(
             accel_noise_m_s2_rt_hz=g.accel_noise_m_s2_rt_hz,
             gyro_noise_rad_s_rt_hz=max(g.gyro_noise_rad_s_rt_hz, 1e-7),
-            accel_bias_rw_m_s2_rt_s=math.sqrt(2.0 * g.accel_bias_instability_m_s2**2 / tau + (0.02 * sf_acc) ** 2 / 60.0),
+            accel_bias_rw_m_s2_rt_s=math.sqrt(q_iso),
             gyro_bias_rw_rad_s_rt_s=math.sqrt(2.0 * g.gyro_bias_instability_rad_s**2 / tau) + 1e-7,
             accel_turn_on_sigma_m_s2=math.hypot(g.accel_turn_on_bias_m_s2, sf_acc),
             gyro_turn_on_sigma_rad_s=max(g.gyro_turn_on_bias_rad_s, 1e-6),
-            accel_scale_error=g.accel_scale_factor_ppm * 1e-6 + math.radians(g.axis_misalignment_deg),
-            gyro_scale_error=g.gyro_scale_factor_ppm * 1e-6 + math.radians(g.axis_misalignment_deg),
+            accel_scale_error=g.accel_scale_factor_ppm * 1e-6 + mis,
+            gyro_scale_error=g.gyro_scale_factor_ppm * 1e-6 + mis,
+            accel_bias_rw_axis_m_s2_rt_s=tuple(float(a) for a in axis),
+            accel_bias_gm_sigma_m_s2=g.accel_bias_instability_m_s2 if gm else 0.0,
+            gyro_bias_gm_sigma_rad_s=g.gyro_bias_instability_rad_s if gm else 0.0,
+            bias_correlation_time_s=tau if gm else 0.0,
         )
+
+
+def gauss_markov_pull_scale(dt_s: float, tau_s: float, first: bool = False) -> float:
+    """Sigma of the pull B(k) - C(k) towards the turn-on bias, in units of the Gauss-Markov sigma.
+
+    The GM sequence g_k = phi g_k-1 + w (phi = exp(-dt/tau), var w = sigma^2 (1 - phi^2))
+    has the information of a random walk of variance ~ var w / phi between keyframes (the
+    IMU factor's, q dt with q = 2 sigma^2 / tau) plus a pull towards the mean at each
+    keyframe of variance sigma^2 (1 + phi) / (1 - phi); the first keyframe's is
+    sigma^2 (1 + phi). (The newest keyframe's exact pull would be the first's; it gets the
+    interior one, a little less information, as it will have once the next one comes.)
+    """
+    phi = math.exp(-dt_s / tau_s)
+    return math.sqrt(1.0 + phi) if first else math.sqrt((1.0 + phi) / (1.0 - phi))
 
 
 def _imu_params(noise: ImuNoise) -> gtsam.PreintegrationCombinedParams:
@@ -60,7 +98,7 @@ def _imu_params(noise: ImuNoise) -> gtsam.PreintegrationCombinedParams:
     p.setAccelerometerCovariance(np.eye(3) * noise.accel_noise_m_s2_rt_hz**2)
     p.setGyroscopeCovariance(np.eye(3) * noise.gyro_noise_rad_s_rt_hz**2)
     p.setIntegrationCovariance(np.eye(3) * 1e-12)
-    p.setBiasAccCovariance(np.eye(3) * noise.accel_bias_rw_m_s2_rt_s**2)
+    p.setBiasAccCovariance(np.diag(noise.accel_bias_rw_m_s2_rt_s**2 + np.asarray(noise.accel_bias_rw_axis_m_s2_rt_s) ** 2))
     p.setBiasOmegaCovariance(np.eye(3) * noise.gyro_bias_rw_rad_s_rt_s**2)
     p.setOmegaCoriolis(earth.EARTH_RATE_ECEF_RAD_S.copy())
     return p
