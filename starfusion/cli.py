@@ -188,7 +188,6 @@ def _read_manifest(path_text: str, required: tuple[str, ...]):
 
 
 def _row_image_path(folder, row) -> tuple[str, str]:
-
     image = (row.get("image") or "").strip()
     return image, str(Path(image) if Path(image).is_absolute() else folder / image)
 
@@ -241,7 +240,6 @@ def _add_calibrate(sub) -> None:
 
 
 def _cmd_calibrate(args) -> int:
-
     from starfusion.calibrate import CalibrationFrame, calibrate_camera
     from starfusion.detect import detect_stars
     from starfusion.errors import InputError
@@ -588,7 +586,6 @@ def _add_demo(sub) -> None:
 
 
 def _cmd_demo(args) -> int:
-
     from starfusion.demo import run_demo
 
     run_demo(sys.stdout, Path(args.out_dir))

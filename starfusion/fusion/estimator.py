@@ -413,14 +413,13 @@ class StarInertialEstimator:
         """
         nb = self.noise
         scale = gauss_markov_pull_scale(dt_s or self.cfg.keyframe_interval_s, nb.bias_correlation_time_s, dt_s is None)
-        sig = np.r_[np.full(3, nb.accel_bias_gm_sigma_m_s2), np.full(3, nb.gyro_bias_gm_sigma_rad_s)] * scale
+        sig = nb.bias_gm_sigmas * scale
         return gtsam.BetweenFactorConstantBias(C(k), B(k), gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Diagonal.Sigmas(sig))
 
     def _bias_mean_link(self, k: int, dt_s: float):
         """C(k-1) -> C(k): the turn-on bias, constant but for a slow walk that keeps it a chain."""
         nb = self.noise
-        sig = BIAS_MEAN_WALK * np.r_[np.full(3, nb.accel_bias_gm_sigma_m_s2), np.full(3, nb.gyro_bias_gm_sigma_rad_s)] \
-            * math.sqrt(dt_s / nb.bias_correlation_time_s)
+        sig = BIAS_MEAN_WALK * nb.bias_gm_sigmas * math.sqrt(dt_s / nb.bias_correlation_time_s)
         return gtsam.BetweenFactorConstantBias(C(k - 1), C(k), gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Diagonal.Sigmas(sig))
 
     # -- the incremental pass --------------------------------------------------------

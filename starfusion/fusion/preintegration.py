@@ -41,6 +41,11 @@ class ImuNoise:
     gyro_bias_gm_sigma_rad_s: float = 0.0
     bias_correlation_time_s: float = 0.0
 
+    @property
+    def bias_gm_sigmas(self) -> np.ndarray:
+        """Gauss-Markov 1-sigma per bias component (accelerometer x, y, z, gyro x, y, z)."""
+        return np.r_[np.full(3, self.accel_bias_gm_sigma_m_s2), np.full(3, self.gyro_bias_gm_sigma_rad_s)]
+
     @classmethod
     def from_grade(cls, grade: str, bias_model: str = "random_walk") -> "ImuNoise":
         """Noise of a datasheet grade. bias_model "random_walk": the in-run bias as a random walk of
@@ -155,22 +160,26 @@ class _ImuCursor:
             if i + 1 < n and end >= t[i + 1]:
                 i += 1
 
-    def stats(self, t_lo_ns: int, t_hi_ns: int) -> tuple[float, float] | None:
-        """(largest |specific force| - 1 g deviation, largest rate) over the window: the manoeuvre's size."""
+    def _window(self, t_lo_ns: int, t_hi_ns: int) -> slice | None:
+        """The samples in [t_lo, t_hi], or None if there are none."""
         lo = int(np.searchsorted(self.t, t_lo_ns))
         hi = int(np.searchsorted(self.t, t_hi_ns, side="right"))
-        if hi <= lo:
+        return slice(lo, hi) if hi > lo else None
+
+    def stats(self, t_lo_ns: int, t_hi_ns: int) -> tuple[float, float] | None:
+        """(largest |specific force| - 1 g deviation, largest rate) over the window: the manoeuvre's size."""
+        win = self._window(t_lo_ns, t_hi_ns)
+        if win is None:
             return None
-        f = np.linalg.norm(self.f[lo:hi], axis=1)
-        w = np.linalg.norm(self.w[lo:hi], axis=1)
+        f = np.linalg.norm(self.f[win], axis=1)
+        w = np.linalg.norm(self.w[win], axis=1)
         return float(np.max(np.abs(f - 9.81))), float(np.max(w))
 
     def mean(self, t_lo_ns: int, t_hi_ns: int) -> tuple[np.ndarray, np.ndarray] | None:
-        lo = int(np.searchsorted(self.t, t_lo_ns))
-        hi = int(np.searchsorted(self.t, t_hi_ns, side="right"))
-        if hi <= lo:
+        win = self._window(t_lo_ns, t_hi_ns)
+        if win is None:
             return None
-        return self.f[lo:hi].mean(axis=0), self.w[lo:hi].mean(axis=0)
+        return self.f[win].mean(axis=0), self.w[win].mean(axis=0)
 
 
 def predict_state(pim, pose_i: gtsam.Pose3, v_i: np.ndarray, bias, g_i: np.ndarray) -> tuple[gtsam.Pose3, np.ndarray]:
