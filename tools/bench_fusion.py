@@ -189,6 +189,11 @@ def scenario_30min(tmp, grade, seed, minutes, args):
     mis = np.degrees(res.mount_misalignment_rad) * 3600
     true_mis = np.degrees(np.asarray(log.truth.metadata["camera_misalignment_cam_rad"])) * 3600
     print(f"  camera mount misalignment estimate {np.round(mis, 0)}\" vs truth {np.round(true_mis, 0)}\"")
+    if res.gyro_scale is not None:
+        g = res.gyro_scale
+        true_sf = np.asarray(log.truth.metadata["gyro_scale_factor"]) * 1e6
+        print(f"  gyro scale factor estimate x, y, z {np.round(np.diag(g.S) * 1e6)} +- {np.round(g.sigma[:3] * 1e6)} ppm "
+              f"vs truth {np.round(true_sf)} ppm ({g.intervals} plate-to-plate intervals)")
     return rows, res, log
 
 

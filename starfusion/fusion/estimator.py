@@ -33,6 +33,7 @@ channel, which stars and IMU alone cannot.
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import math
 import time
 import warnings
@@ -46,6 +47,7 @@ from gtsam.symbol_shorthand import B, C, G, M, V, X, Z
 from starfusion import earth
 from starfusion.errors import InputError
 from starfusion.fusion import factors
+from starfusion.fusion.gyro_calibration import GyroScaleCalibrator, GyroScaleEstimate
 from starfusion.fusion.preintegration import (  # noqa: F401 (re-exported)
     NS,
     ImuNoise,
@@ -122,6 +124,9 @@ class FusionConfig:
     use_fixes: bool = True
     use_star_flow: bool = True  # relative rotation between consecutive frames from their stars
     use_transport_rate: bool = False  # displacement from the change of zenith (ablation; with use_fixes=False)
+    # the gyro's scale factor and symmetric axis error from plate-to-plate rotations, applied as
+    # estimated online and in full when smoothing (gyro_calibration.py)
+    gyro_calibration: bool = True
     transport_rate_baseline_s: float = 30.0
     vehicle_accel_sigma_m_s2: float = 0.005  # smooth cruise; raise it for turbulence
     # "random_walk": IMU bias as a random walk (widened for scale-factor errors); "gauss_markov":
@@ -193,6 +198,7 @@ class FusionResult:
     attitudes_rejected: int = 0
     flows_used: int = 0
     transport_factors: int = 0
+    gyro_scale: GyroScaleEstimate | None = None
 
 
 FrameSource = Callable[[int, np.ndarray | None], FrameObservation | None]
@@ -225,6 +231,7 @@ class StarInertialEstimator:
     def __init__(self, config: FusionConfig, imu, body_R_cam_nominal: np.ndarray, *, baro=None):
         self.cfg = config
         self.noise = ImuNoise.from_grade(config.imu_grade, config.bias_model)
+        self._gyro_scale_error0 = self.noise.gyro_scale_error
         self.params = _imu_params(self.noise)
         self.R_bc0 = np.asarray(body_R_cam_nominal, dtype=np.float64)
         self.warnings: list[str] = []
@@ -252,8 +259,39 @@ class StarInertialEstimator:
         self.current: dict | None = None
         self.frame_index: list[int | None] = []
         self.flows_used = 0
+        self.imu_factor_index: dict[int, int] = {}  # keyframe k -> index of the IMU factor (k-1, k) in self.graph
+        self.gyro_cal = self._gyro_calibrator(imu) if config.gyro_calibration else None
 
     # -- helpers ---------------------------------------------------------------------
+
+    def _gyro_calibrator(self, imu) -> GyroScaleCalibrator:
+        from starfusion.sim.imu import imu_grade
+
+        g, nz = imu_grade(self.cfg.imu_grade), self.noise
+        return GyroScaleCalibrator(
+            np.asarray(imu.t_ns), np.asarray(imu.gyro_body_rad_s), self.R_bc0,
+            scale_sigma=max(g.gyro_scale_factor_ppm * 1e-6, 1e-6), axis_sigma_rad=max(math.radians(g.axis_misalignment_deg), 1e-6),
+            mount_sigma_rad=math.radians(self.cfg.mount_sigma_deg), turn_on_sigma_rad_s=nz.gyro_turn_on_sigma_rad_s,
+            bias_rw_rad_s_rt_s=nz.gyro_bias_rw_rad_s_rt_s, gyro_noise_rad_s_rt_hz=nz.gyro_noise_rad_s_rt_hz,
+            frame_time_sigma_s=self.cfg.frame_time_sigma_s, attitude_floor_rad=math.radians(self.cfg.attitude_floor_arcsec / 3600.0))
+
+    def _calibrate_gyro(self, obs: FrameObservation | None, force: bool = False) -> None:
+        """Feed a solved frame to the gyro calibration; after a long interval (a turn) or every 30, re-solve and apply.
+
+        Only frames whose plate attitude the estimator accepted: a false match 2 deg off would
+        otherwise be taken for scale factor (measured: 11 km of smoothed error on the test flight).
+        """
+        cal = self.gyro_cal
+        if cal is None:
+            return
+        span_s = cal.add_frame(obs.t_ns, obs.ecef_R_cam, obs.attitude_cov_cam_rad2) if obs is not None else 0.0
+        if not (force or span_s > 3.0 or (span_s > 0 and cal.intervals % 30 == 0)):
+            return
+        est = cal.solve()
+        self.imu.gyro_S = est.S
+        # what is left of the scale error after calibration goes into the turn noise (_interval_params)
+        left = max(est.residual_scale_error, 2e-5)
+        self.noise = dataclasses.replace(self.noise, gyro_scale_error=min(self._gyro_scale_error0, left))
 
     def _warn(self, message: str) -> None:
         key = message.split(" after ")[0] if message.startswith("IMU gap") else message
@@ -486,17 +524,21 @@ class StarInertialEstimator:
         self.frame_used = [True]
         self.current = dict(pose=pose, v=v0, bias=zero_bias, M=np.eye(3), c=zero_bias)
         self._add_frame_factors(0, obs, graph, values, gate=False)
+        self._calibrate_gyro(obs)
         self._add_baro(0, t_ns, graph)
         self._update(graph, values, stamps)
         return True
 
-    def _add_frame_factors(self, k: int, obs: FrameObservation, graph, values, gate: bool) -> None:
+    def _add_frame_factors(self, k: int, obs: FrameObservation, graph, values, gate: bool) -> bool:
+        """The frame's attitude and fix factors; False if its plate attitude was refused (a false match?)."""
         cur = self.current
+        accepted = True
         R, p, v, bias, Mh = cur["pose"].rotation().matrix(), np.asarray(cur["pose"].translation()), cur["v"], cur["bias"], cur["M"]
         if self.cfg.coupling == "tight":
             m = self.imu.mean(obs.t_ns - NS // 20, obs.t_ns + NS // 20)
             omega = float(np.linalg.norm(m[1])) if m is not None else 0.0
             af = self._attitude_factor(k, obs, R, Mh, omega)
+            accepted = af is not None
             if af is not None:
                 graph.add(af)
                 self.graph.add(af)
@@ -511,6 +553,7 @@ class StarInertialEstimator:
                 self.transport_factor_index[k] = self.graph.size()
                 graph.add(tf)
                 self.graph.add(tf)
+        return accepted
 
     def _add_baro(self, k: int, t_ns: int, graph) -> None:
         b = self._baro_near(t_ns)
@@ -594,6 +637,7 @@ class StarInertialEstimator:
             self.graph.add(graph.at(i))
         imu_f = gtsam.CombinedImuFactorWithGravityVector(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), G(k - 1), pim)
         link = factors.gravity_link(X(k - 1), G(k - 1), self.cfg.gravity_sigma_m_s2)
+        self.imu_factor_index[k] = self.graph.size()
         for f in (imu_f, link):
             graph.add(f)
             self.graph.add(f)
@@ -602,7 +646,8 @@ class StarInertialEstimator:
         self.current = dict(pose=pose_j, v=v_j, bias=cur["bias"], M=cur["M"], z=cur.get("z", 0.0), c=cur["c"])
         if obs is not None:
             self.frames[k] = obs
-            self._add_frame_factors(k, obs, graph, values, gate=True)
+            if self._add_frame_factors(k, obs, graph, values, gate=True):
+                self._calibrate_gyro(obs)  # applies from the next interval on
         prev_frame = self.frame_index[-1] if self.frame_index else None
         self.frame_index.append(frame_index)
         if flow is not None and frame_index is not None and prev_frame is not None and frame_index == prev_frame + 1:
@@ -619,7 +664,10 @@ class StarInertialEstimator:
             raise InputError("non-finite estimate")
         if obs is not None and self.cfg.coupling == "tight":
             self._attitude_known = True
-            self._att_sigma_arcsec = math.degrees(math.sqrt(max(np.max(np.linalg.eigvalsh(cov[:3, :3])), 0.0))) * 3600
+        # the attitude gate's sigma is the marginal at every keyframe, so it grows across a run of
+        # refused or missing frames (a turn without stars); held at the last frame's, a consumer
+        # gyro's 0.5 % scale factor over a 200 deg turn (1 deg) was refused ever after
+        self._att_sigma_arcsec = math.degrees(math.sqrt(max(np.max(np.linalg.eigvalsh(cov[:3, :3])), 0.0))) * 3600
         E = _enu_basis(np.asarray(pose.translation()))
         ce = E.T @ cov_p @ E
         self._last_sigma_h = math.sqrt(max(ce[0, 0] + ce[1, 1], 0.0))
@@ -699,6 +747,7 @@ class StarInertialEstimator:
         self.graph = keep
         self.fix_factor_index = {kk: moved[i] for kk, i in self.fix_factor_index.items() if i in moved}
         self.transport_factor_index = {kk: moved[i] for kk, i in self.transport_factor_index.items() if i in moved}
+        self.imu_factor_index = {kk: moved[i] for kk, i in self.imu_factor_index.items() if i in moved}
         self._fix_meas = {kk: m for kk, m in self._fix_meas.items() if kk < k}
 
     def record_first(self) -> None:
@@ -724,12 +773,13 @@ class StarInertialEstimator:
             # points, calculateBestEstimate, was measured a worse start after a km-scale shift)
             values = self.isam.calculateEstimate()
         n = len(self.t)
+        self._calibrate_gyro(None, force=True)  # the whole flight's gyro calibration
         # Gauss-Newton with QR (LM crawled here: its damping fights the weakly
         # observable bias/position mode); the fix factors are rebuilt at each
         # pass's estimate; covariances from the final QR elimination (below).
         bayes_tree = None
         for _ in range(max(1, self.cfg.smoothing_passes)):
-            graph = self._graph_with_fixes(values) if self._fix_meas else self.graph
+            graph = self._graph_with_fixes(values) if (self._fix_meas or self.gyro_cal is not None) else self.graph
             ordering = graph.orderingCOLAMD()
             err = graph.error(values)
             for _ in range(3):
@@ -769,9 +819,10 @@ class StarInertialEstimator:
         """The graph with every fix (and transport-rate) factor rebuilt at the current estimate."""
         out = gtsam.NonlinearFactorGraph()
         rebuilt = set(self.fix_factor_index.values()) | set(self.transport_factor_index.values())
+        imu_factors = self._reintegrated_imu_factors(values) if self.gyro_cal is not None else {}
         for i in range(self.graph.size()):
             if i not in rebuilt:
-                out.add(self.graph.at(i))
+                out.add(imu_factors.get(i, self.graph.at(i)))
         for k in sorted(self.frames if self.cfg.use_fixes else self._fix_meas):
             pose = values.atPose3(X(k))
             online = k in self.fix_factor_index or not self.cfg.use_fixes
@@ -784,6 +835,22 @@ class StarInertialEstimator:
             f = self._transport_factor(k)
             if f is not None:
                 out.add(f)
+        return out
+
+    def _reintegrated_imu_factors(self, values) -> dict[int, gtsam.NonlinearFactor]:
+        """Every IMU factor preintegrated again with the final gyro calibration, about the current bias.
+
+        Online, each interval was integrated with the calibration known at its time (none
+        before the first turn); the smoother has the whole flight's.
+        """
+        out = {}
+        for k, i in self.imu_factor_index.items():
+            t0, t1 = self.t[k - 1], self.t[k]
+            m = self.imu.stats(t0, t1)
+            params = self.params if m is None else _interval_params(self.noise, self.params, *m)
+            pim = gtsam.PreintegratedCombinedMeasurements(params, values.atConstantBias(B(k - 1)))
+            self.imu.integrate(pim, t0, t1)
+            out[i] = gtsam.CombinedImuFactorWithGravityVector(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), G(k - 1), pim)
         return out
 
     def _values_from_rows(self) -> gtsam.Values:
@@ -911,4 +978,5 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
         smoothed, mount, baro_off = est.smooth()
         timing["smooth_s"] = time.perf_counter() - t2
     return FusionResult(online, smoothed, mount, baro_off, tuple(est.warnings), timing, used, est.fixes_rejected,
-                        est.attitudes_rejected, est.flows_used, len(est.transport_factor_index))
+                        est.attitudes_rejected, est.flows_used, len(est.transport_factor_index),
+                        est.gyro_cal.solve() if est.gyro_cal is not None else None)

@@ -150,6 +150,7 @@ class FusionOutput:
             "status": "complete", "frames_used": str(result.frames_used),
             "mount_misalignment_cam_arcsec": ",".join(f"{x:.2f}" for x in mis),
             "baro_offset_m": f"{result.baro_offset_m:.2f}",
+            **_gyro_scale_metadata(result),
             **{f"states.{k}": str(v) for k, v in self.written.items()}})
         self._done = True
         self._out.close()
@@ -181,12 +182,26 @@ def write_fusion_output(path, result: FusionResult, *, source: str = "", config:
     return {k: v for k, v in out.written.items() if v}
 
 
+def _gyro_scale_metadata(result: FusionResult) -> dict[str, str]:
+    g = result.gyro_scale
+    if g is None:
+        return {}
+    ppm = g.S[[0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]] * 1e6
+    return {"gyro_scale_sym_ppm": ",".join(f"{x:.0f}" for x in ppm),  # s_x, s_y, s_z, m_xy, m_xz, m_yz
+            "gyro_scale_sigma_ppm": ",".join(f"{x:.0f}" for x in g.sigma * 1e6),
+            "gyro_scale_intervals": str(g.intervals)}
+
+
 def fusion_summary(result: FusionResult) -> str:
     mis = np.degrees(result.mount_misalignment_rad) * 3600
     parts = [f"{result.frames_used} frames used", f"{result.flows_used} star-flow factors"]
     if result.fixes_rejected or result.attitudes_rejected:
         parts.append(f"{result.fixes_rejected} fixes and {result.attitudes_rejected} plate attitudes rejected")
     parts.append("camera mount misalignment estimate " + ", ".join(f"{x:+.0f}\"" for x in mis))
+    if result.gyro_scale is not None:
+        g = result.gyro_scale
+        parts.append("gyro scale factor estimate (x, y, z) " + ", ".join(
+            f"{s * 1e6:+.0f} +- {e * 1e6:.0f} ppm" for s, e in zip(np.diag(g.S), g.sigma[:3])))
     t = result.timing_s
     parts.append(f"solve {t.get('solve_s', 0):.1f} s, estimate {t.get('estimate_s', 0):.1f} s, smooth {t.get('smooth_s', 0):.1f} s")
     return "; ".join(parts)

@@ -133,6 +133,8 @@ class _ImuCursor:
         self.t, self.f, self.w = t_ns, accel, gyro
         self.max_gap_ns = int(max_gap_s * NS)
         self.warn = warn
+        # gyro scale factor / axis error estimated in flight (gyro_calibration): w_meas = (I + S) w + b
+        self.gyro_S = np.zeros((3, 3))
 
     def integrate(self, pim, t_from_ns: int, t_to_ns: int) -> None:
         """Integrate [t_from, t_to]: samples are instantaneous, so each piece takes the value interpolated
@@ -155,7 +157,7 @@ class _ImuCursor:
                     if end - cur > self.max_gap_ns:
                         self.warn(f"no IMU samples for {(end - cur) / NS:.3f} s after t={cur} ns: coasting on the last sample")
                     f, g = self.f[min(i, n - 1)], self.w[min(i, n - 1)]
-                pim.integrateMeasurement(f, g, (end - cur) / NS)
+                pim.integrateMeasurement(f, g - self.gyro_S @ g, (end - cur) / NS)
             cur = end
             if i + 1 < n and end >= t[i + 1]:
                 i += 1
@@ -179,7 +181,8 @@ class _ImuCursor:
         win = self._window(t_lo_ns, t_hi_ns)
         if win is None:
             return None
-        return self.f[win].mean(axis=0), self.w[win].mean(axis=0)
+        w = self.w[win].mean(axis=0)
+        return self.f[win].mean(axis=0), w - self.gyro_S @ w
 
 
 def predict_state(pim, pose_i: gtsam.Pose3, v_i: np.ndarray, bias, g_i: np.ndarray) -> tuple[gtsam.Pose3, np.ndarray]:
