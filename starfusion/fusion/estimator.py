@@ -665,8 +665,7 @@ class StarInertialEstimator:
         if obs is not None and self.cfg.coupling == "tight":
             self._attitude_known = True
         # the attitude gate's sigma is the marginal at every keyframe, so it grows across a run of
-        # refused or missing frames (a turn without stars); held at the last frame's, a consumer
-        # gyro's 0.5 % scale factor over a 200 deg turn (1 deg) was refused ever after
+        # refused or missing frames (a turn without stars) instead of staying at the last frame's
         self._att_sigma_arcsec = math.degrees(math.sqrt(max(np.max(np.linalg.eigvalsh(cov[:3, :3])), 0.0))) * 3600
         E = _enu_basis(np.asarray(pose.translation()))
         ce = E.T @ cov_p @ E
