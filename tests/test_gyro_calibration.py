@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from starfusion import earth
-from starfusion.fusion.gyro_calibration import GyroScaleCalibrator, sym_from_params
+from starfusion.fusion.gyro_calibration import _PARAM_INDEX, GyroScaleCalibrator, sym_from_params
 from starfusion.sim.imu import NOMINAL_BODY_R_CAM
 from starfusion.strapdown import _cumulative_product, so3_exp
 
@@ -66,11 +66,15 @@ def _calibrate(seed: int, turns: bool, S_true: np.ndarray, duration_s: float = 9
 S_TRUE = sym_from_params(np.array([1.5e-3, -1.2e-3, -6.0e-3, 6.5e-4, -3.0e-4, 1.5e-4]))
 
 
+def test_params_round_trip():
+    assert np.array_equal(sym_from_params(np.arange(6.0))[_PARAM_INDEX], np.arange(6.0))
+
+
 @pytest.mark.parametrize("seed", [1, 2])
 def test_turns_calibrate_the_scale_factor(seed):
     est = _calibrate(seed, True, S_TRUE)
-    theta_true = S_TRUE[[0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]]
-    theta = est.S[[0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]]
+    theta_true = np.array([1.5e-3, -1.2e-3, -6.0e-3, 6.5e-4, -3.0e-4, 1.5e-4])
+    theta = est.params
     z = (theta - theta_true) / est.sigma
     assert np.all(np.abs(z) < 4.0), (theta, theta_true, est.sigma)
     # the turn axis (body z): 15 minutes of turns measure it to ~10 % of the 0.6 % error (prior 0.5 %)

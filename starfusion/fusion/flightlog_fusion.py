@@ -186,8 +186,7 @@ def _gyro_scale_metadata(result: FusionResult) -> dict[str, str]:
     g = result.gyro_scale
     if g is None:
         return {}
-    ppm = g.S[[0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]] * 1e6
-    return {"gyro_scale_sym_ppm": ",".join(f"{x:.0f}" for x in ppm),  # s_x, s_y, s_z, m_xy, m_xz, m_yz
+    return {"gyro_scale_sym_ppm": ",".join(f"{x:.0f}" for x in g.params * 1e6),  # s_x, s_y, s_z, m_xy, m_xz, m_yz
             "gyro_scale_sigma_ppm": ",".join(f"{x:.0f}" for x in g.sigma * 1e6),
             "gyro_scale_intervals": str(g.intervals)}
 

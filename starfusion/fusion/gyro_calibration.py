@@ -29,11 +29,13 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import cho_factor, cho_solve, solve_triangular
 
 from starfusion import earth
 from starfusion.strapdown import _cumulative_product, so3_exp, so3_log
 
 NS = 1_000_000_000
+_PARAM_INDEX = ([0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2])  # (s_x, s_y, s_z, m_xy, m_xz, m_yz) in S
 MAX_INTERVAL_S = 300.0  # longer gaps: the bias is not linear over them and the ARW swamps the scale
 
 
@@ -49,6 +51,11 @@ class GyroScaleEstimate:
     def correct(self, w_rad_s: np.ndarray) -> np.ndarray:
         """The rate with S removed (bias left in; first order: (I + S)^-1 ~ I - S, S < 1 % leaves < 1e-4 of it)."""
         return np.asarray(w_rad_s) - np.asarray(w_rad_s) @ self.S.T
+
+    @property
+    def params(self) -> np.ndarray:
+        """(s_x, s_y, s_z, m_xy, m_xz, m_yz), the order of ``sigma``."""
+        return self.S[_PARAM_INDEX]
 
     @property
     def residual_scale_error(self) -> float:
@@ -184,9 +191,9 @@ class GyroScaleCalibrator:
 
     def solve(self) -> GyroScaleEstimate:
         # the bias knots make N banded but for the 9 constants; dense is fast at these sizes (2 h: 375)
-        L = np.linalg.cholesky(self.N)
-        x = self.x = np.linalg.solve(L.T, np.linalg.solve(L, self.rhs))
-        Linv9 = np.linalg.solve(L, np.eye(self.n)[:, :9])
-        var = np.sum(Linv9**2, axis=0)
+        L, lower = cho_factor(self.N, lower=True)
+        x = self.x = cho_solve((L, lower), self.rhs)
+        # var of the first 9: the squared columns of L^-1 (N^-1 = L^-T L^-1)
+        var = np.sum(solve_triangular(L, np.eye(self.n)[:, :9], lower=True) ** 2, axis=0)
         self.estimate = GyroScaleEstimate(sym_from_params(x[:6]), np.sqrt(var[:6]), x[6:9].copy(), self.intervals)
         return self.estimate
