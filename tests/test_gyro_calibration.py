@@ -88,3 +88,16 @@ def test_straight_flight_leaves_the_prior():
     # absorb); the estimate stays near zero and its sigma near the prior's
     assert np.all(est.sigma[:3] > 0.5 * 5e-3)
     assert np.max(np.abs(np.diag(est.S))) < 1e-3
+
+
+def test_a_log_of_days_keeps_the_problem_small():
+    """48 h of IMU: the bias knots spread out (dense normal matrix), not 8655 unknowns."""
+    from starfusion.fusion.gyro_calibration import MAX_KNOTS
+
+    t_ns = np.array([0, 24 * 3600, 48 * 3600], dtype=np.int64) * 10**9
+    cal = GyroScaleCalibrator(t_ns, np.zeros((3, 3)), NOMINAL_BODY_R_CAM, scale_sigma=3e-4,
+                              axis_sigma_rad=1e-3, mount_sigma_rad=5e-3, turn_on_sigma_rad_s=1e-4,
+                              bias_rw_rad_s_rt_s=1e-7, gyro_noise_rad_s_rt_hz=1e-5, frame_time_sigma_s=0.002,
+                              attitude_floor_rad=1e-6)
+    assert cal.n <= 9 + 3 * (MAX_KNOTS + 2)
+    assert np.all(np.isfinite(cal.solve().sigma))

@@ -36,6 +36,7 @@ from starfusion.strapdown import _cumulative_product, so3_exp, so3_log
 
 NS = 1_000_000_000
 _PARAM_INDEX = ([0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2])  # (s_x, s_y, s_z, m_xy, m_xz, m_yz) in S
+MAX_KNOTS = 600
 MAX_INTERVAL_S = 300.0  # longer gaps: the bias is not linear over them and the ARW swamps the scale
 
 
@@ -113,8 +114,12 @@ class GyroScaleCalibrator:
         self.t, self.w = np.asarray(t_ns, dtype=np.int64), np.asarray(gyro_rad_s, dtype=np.float64)
         self.R_bc0 = np.asarray(body_R_cam_nominal, dtype=np.float64)
         self.t_start = int(self.t[0])
-        self.knot_ns = int(knot_s * NS)
-        n_knots = int((int(self.t[-1]) - self.t_start) // self.knot_ns) + 2
+        # the normal matrix is dense (9 + 3 per knot): past MAX_KNOTS the knots spread out, so a
+        # log of days does not take gigabytes and minutes per solve (10 h at 60 s: 1809 unknowns)
+        span_ns = int(self.t[-1]) - self.t_start
+        self.knot_ns = max(int(knot_s * NS), -(-span_ns // MAX_KNOTS))
+        knot_s = self.knot_ns / NS
+        n_knots = int(span_ns // self.knot_ns) + 2
         self.n = 9 + 3 * n_knots
         self.N = np.zeros((self.n, self.n))
         self.rhs = np.zeros(self.n)
