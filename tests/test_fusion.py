@@ -156,6 +156,11 @@ def test_imu_gap_is_coasted_with_a_warning(flight, clean):
     gappy = ImuStream(imu.t_ns[keep], imu.accel_body_m_s2[keep], imu.gyro_body_rad_s[keep])
     with pytest.warns(FusionWarning, match="IMU gap of 2.0"):
         res = _run(log, t, obs, imu=gappy)
+    # reported by the online pass (once per keyframe interval it spans), not again when the
+    # smoother preintegrates the intervals anew
+    online = _run(log, t, obs, imu=gappy, smooth=False)
+    n_gap = [sum(w.startswith("IMU gap of 2.0") for w in r.warnings) for r in (res, online)]
+    assert n_gap[0] == n_gap[1] >= 1, n_gap
     err = _horizontal_error_m(log, res.smoothed)
     err_clean = _horizontal_error_m(log, clean.smoothed)
     assert np.sqrt(np.mean(err**2)) < 1.5 * np.sqrt(np.mean(err_clean**2)) + 100.0

@@ -843,13 +843,17 @@ class StarInertialEstimator:
         before the first turn); the smoother has the whole flight's.
         """
         out = {}
-        for k, i in self.imu_factor_index.items():
-            t0, t1 = self.t[k - 1], self.t[k]
-            m = self.imu.stats(t0, t1)
-            params = self.params if m is None else _interval_params(self.noise, self.params, *m)
-            pim = gtsam.PreintegratedCombinedMeasurements(params, values.atConstantBias(B(k - 1)))
-            self.imu.integrate(pim, t0, t1)
-            out[i] = gtsam.CombinedImuFactorWithGravityVector(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), G(k - 1), pim)
+        warn, self.imu.warn = self.imu.warn, lambda message: None  # its gaps were reported the first time
+        try:
+            for k, i in self.imu_factor_index.items():
+                t0, t1 = self.t[k - 1], self.t[k]
+                m = self.imu.stats(t0, t1)
+                params = self.params if m is None else _interval_params(self.noise, self.params, *m)
+                pim = gtsam.PreintegratedCombinedMeasurements(params, values.atConstantBias(B(k - 1)))
+                self.imu.integrate(pim, t0, t1)
+                out[i] = gtsam.CombinedImuFactorWithGravityVector(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), G(k - 1), pim)
+        finally:
+            self.imu.warn = warn
         return out
 
     def _values_from_rows(self) -> gtsam.Values:
