@@ -94,7 +94,9 @@ def integrate_interval(t_ns: np.ndarray, gyro: np.ndarray, t0_ns: int, t1_ns: in
     edges = edges[np.r_[True, np.diff(edges) > 0]]
     mid = 0.5 * (edges[:-1] + edges[1:])
     dt = np.diff(edges) / NS
-    w = np.stack([np.interp(mid, t_ns, gyro[:, i]) for i in range(3)], axis=1)
+    # only the samples around the interval: np.interp converts whole arrays, O(flight) per call
+    near = slice(max(lo - 1, 0), min(hi + 1, len(t_ns)))
+    w = np.stack([np.interp(mid, t_ns[near], gyro[near, i]) for i in range(3)], axis=1)
     w = w - bias
     w = w - w @ S.T
     P = _cumulative_product(so3_exp(w * dt[:, None]))
