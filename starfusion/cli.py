@@ -435,8 +435,9 @@ def _fusion_args(p) -> None:
                         "(measured better for consumer MEMS, worse for tactical: docs/fusion.md)")
     p.add_argument("--start-from-gnss", action="store_true",
                    help="start from /gps/fix at the first frame (GNSS lost after that); default: unknown start")
-    p.add_argument("--no-gyro-calibration", action="store_true",
-                   help="do not estimate the gyro's scale factor and axis error from plate-to-plate rotations")
+    p.add_argument("--gyro-calibration", choices=("auto", "on", "off"), default="auto",
+                   help="estimate the gyro's scale factor and axis error from plate-to-plate rotations; "
+                        "auto (default): on for consumer MEMS, off for tactical and better (measured: docs/fusion.md)")
 
 
 def _fusion_config(args, **kw):
@@ -445,7 +446,7 @@ def _fusion_config(args, **kw):
     return FusionConfig(imu_grade=args.imu_grade, coupling=args.coupling,
                         vehicle_accel_sigma_m_s2=args.vehicle_accel_sigma,
                         keyframe_interval_s=args.keyframe_interval_s, bias_model=args.bias_model,
-                        gyro_calibration=not args.no_gyro_calibration, **kw)
+                        gyro_calibration=args.gyro_calibration, **kw)
 
 
 def _run_fusion_cmd(args, *, smooth: bool, estimators: tuple[str, ...], **kw) -> int:

@@ -242,18 +242,23 @@ def test_solver_failure_keeps_the_estimate_so_far(flight, monkeypatch):
 
 
 def test_gyro_calibration_on_and_off(flight, clean):
-    """The in-flight gyro calibration: estimated, applied, reported; switched off it is absent.
+    """The in-flight gyro calibration: estimated, applied, reported; off (auto for tactical) it is absent.
 
     The 4-minute flight's turns measure the turn axis (body z) scale factor better than the
     300 ppm datasheet prior; tests/test_gyro_calibration.py checks the estimate against the truth.
     """
+    from starfusion.errors import InputError
+
     log, t, obs = flight
-    g = clean.gyro_scale
-    assert g is not None and g.intervals >= 0.5 * clean.frames_used
+    on = _run(log, t, obs, cfg=FusionConfig(gyro_calibration="on"))
+    g = on.gyro_scale
+    assert g is not None and g.intervals >= 0.5 * on.frames_used
     assert g.sigma[2] < 300e-6 and np.all(np.isfinite(g.S))
-    off = _run(log, t, obs, cfg=FusionConfig(gyro_calibration=False))
-    assert off.gyro_scale is None
-    for res in (clean, off):
+    assert clean.gyro_scale is None  # auto: a tactical gyro is not calibrated
+    assert FusionConfig(imu_grade="consumer_mems").calibrates_gyro and not FusionConfig().calibrates_gyro
+    with pytest.raises(InputError, match="gyro_calibration"):
+        FusionConfig(gyro_calibration=True)
+    for res in (clean, on):
         err = _horizontal_error_m(log, res.smoothed)
         sig = np.sqrt(np.trace(res.smoothed.cov_position_ecef_m2, axis1=1, axis2=2))
         assert np.all(np.isfinite(err)) and np.mean(err < 3 * sig) > 0.9

@@ -43,9 +43,11 @@ def test_run_online_with_fixed_lag_and_gnss_start(rendered, capsys):
     d, path = rendered
     out = d / "online.mcap"
     assert main(["run", str(path), "-o", str(out), "--fixed-lag-s", "10", "--start-from-gnss",
-                 "--bias-model", "gauss_markov", "--no-gyro-calibration"]) == 0
+                 "--bias-model", "gauss_markov", "--gyro-calibration", "on"]) == 0
     log = read_flight_log(out)
     assert set(log.trajectories) == {"online"}
+    # the in-flight gyro calibration is reported (s_x..m_yz and their sigmas, ppm)
+    assert len(log.metadata["starfusion_fusion.result"]["gyro_scale_sigma_ppm"].split(",")) == 6
     assert main(["evaluate", str(out), "--truth", str(path), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     # started from GNSS (10 m) and 20 s of stars + IMU: stays within a few hundred metres
@@ -120,8 +122,6 @@ def test_killed_run_leaves_a_readable_file(rendered, monkeypatch, tmp_path):
     assert len(log.trajectories["online"]) >= 9
     full = read_flight_log(out)
     assert full.metadata["starfusion_fusion.result"]["status"] == "complete"
-    # the in-flight gyro calibration is reported (s_x..m_yz and their sigmas, ppm)
-    assert len(full.metadata["starfusion_fusion.result"]["gyro_scale_sigma_ppm"].split(",")) == 6
     np.testing.assert_array_equal(log.trajectories["online"].t_ns, full.trajectories["online"].t_ns[:len(log.trajectories["online"])])
 
 

@@ -178,9 +178,10 @@ def scenario_30min(tmp, grade, seed, minutes, args):
         for gnss in (False, True):
             r = fuse(log, stamps, obs, FusionConfig(imu_grade=grade, bias_model="gauss_markov"), from_gnss=gnss)
             report_fusion("Gauss-Markov bias" + (", known start" if gnss else ""), log, r)
-        # ablation of the in-flight gyro calibration (gyro_calibration.py), default bias model
-        r = fuse(log, stamps, obs, FusionConfig(imu_grade=grade, gyro_calibration=False))
-        report_fusion("no gyro calibration", log, r)
+        # ablation of the in-flight gyro calibration (gyro_calibration.py; "auto": on for consumer only)
+        cal = "off" if FusionConfig(imu_grade=grade).calibrates_gyro else "on"
+        r = fuse(log, stamps, obs, FusionConfig(imu_grade=grade, gyro_calibration=cal))
+        report_fusion(f"gyro calibration {cal}", log, r)
     if args.ablation and grade == "tactical":
         tr = FusionConfig(imu_grade=grade, use_fixes=False, use_transport_rate=True)
         for label, cfg, gnss in [("loose (fix factors only)", FusionConfig(imu_grade=grade, coupling="loose"), False),

@@ -65,6 +65,8 @@ from starfusion.fusion.preintegration import (  # noqa: F401 (re-exported)
 # O(n), a chain keeps it O(1).
 COUPLINGS = ("tight", "loose")
 BIAS_MODELS = ("random_walk", "gauss_markov")
+GYRO_CALIBRATION = ("auto", "on", "off")
+AUTO_GYRO_CALIBRATION_PPM = 1000.0  # "auto" calibrates gyros with a scale factor of this or more
 # the turn-on bias C's walk, per sqrt(correlation time), in GM sigmas: a chain for O(1) updates;
 # 1e-3 (constant in effect) was measured to make the online estimate diverge from an unknown start
 # (whitened Jacobians ~1e8 against a 30 km position prior)
@@ -125,8 +127,10 @@ class FusionConfig:
     use_star_flow: bool = True  # relative rotation between consecutive frames from their stars
     use_transport_rate: bool = False  # displacement from the change of zenith (ablation; with use_fixes=False)
     # the gyro's scale factor and symmetric axis error from plate-to-plate rotations, applied as
-    # estimated online and in full when smoothing (gyro_calibration.py)
-    gyro_calibration: bool = True
+    # estimated online and in full when smoothing (gyro_calibration.py). "auto": on for gyros
+    # whose scale factor is 0.1 % or more (consumer MEMS: measured 1.9 -> 1.0 km), off for better
+    # ones (tactical: measured no gain on 30 min, worse on 1-2 h flights; docs/fusion.md)
+    gyro_calibration: str = "auto"
     transport_rate_baseline_s: float = 30.0
     vehicle_accel_sigma_m_s2: float = 0.005  # smooth cruise; raise it for turbulence
     # "random_walk": IMU bias as a random walk (widened for scale-factor errors); "gauss_markov":
@@ -153,9 +157,19 @@ class FusionConfig:
     fixed_lag_s: float = 0.0
     smoothing_passes: int = 2
 
+    @property
+    def calibrates_gyro(self) -> bool:
+        if self.gyro_calibration != "auto":
+            return self.gyro_calibration == "on"
+        from starfusion.sim.imu import imu_grade
+
+        return imu_grade(self.imu_grade).gyro_scale_factor_ppm >= AUTO_GYRO_CALIBRATION_PPM
+
     def __post_init__(self) -> None:
         if self.coupling not in COUPLINGS:
             raise InputError(f"coupling {self.coupling!r}: pass one of {', '.join(COUPLINGS)}")
+        if self.gyro_calibration not in GYRO_CALIBRATION:
+            raise InputError(f"gyro_calibration {self.gyro_calibration!r}: pass one of {', '.join(GYRO_CALIBRATION)}")
         if self.bias_model not in BIAS_MODELS:
             raise InputError(f"bias_model {self.bias_model!r}: pass one of {', '.join(BIAS_MODELS)}")
         for name in ("vehicle_accel_sigma_m_s2", "keyframe_interval_s", "gravity_sigma_m_s2", "baro_sigma_m",
@@ -260,7 +274,7 @@ class StarInertialEstimator:
         self.frame_index: list[int | None] = []
         self.flows_used = 0
         self.imu_factor_index: dict[int, int] = {}  # keyframe k -> index of the IMU factor (k-1, k) in self.graph
-        self.gyro_cal = self._gyro_calibrator(imu) if config.gyro_calibration else None
+        self.gyro_cal = self._gyro_calibrator(imu) if config.calibrates_gyro else None
 
     # -- helpers ---------------------------------------------------------------------
 
