@@ -216,6 +216,8 @@ def test_config_validation():
         FusionConfig(transport_rate_baseline_s=0.0)
     with pytest.raises(InputError, match="bias_model"):
         FusionConfig(bias_model="constant")
+    with pytest.raises(InputError, match="fix_rate.*plates, gyro"):
+        FusionConfig(fix_rate="accelerometer")
     assert math.isfinite(FusionConfig().huber_k)
     assert isinstance(FrameObservation(0, np.eye(3), np.eye(3)).exposure_s, float)
 
@@ -262,3 +264,58 @@ def test_gyro_calibration_on_and_off(flight, clean):
         err = _horizontal_error_m(log, res.smoothed)
         sig = np.sqrt(np.trace(res.smoothed.cov_position_ecef_m2, axis1=1, axis2=2))
         assert np.all(np.isfinite(err)) and np.mean(err < 3 * sig) > 0.9
+
+
+def _true_cam_rate(log, t_ns: int) -> np.ndarray:
+    """The camera's rate relative to the Earth at t (camera axes), from the 50 Hz truth."""
+    from starfusion.strapdown import matrix_from_quat_wxyz
+
+    tr = log.truth
+    body_R_cam = np.asarray(tr.metadata["body_R_cam"])
+    i = int(np.searchsorted(tr.t_ns, t_ns))
+    Ra, Rb = (matrix_from_quat_wxyz(tr.ecef_quat_wxyz_body[j][None])[0] @ body_R_cam for j in (i - 1, i + 1))
+    return _rotvec(Ra.T @ Rb) / ((tr.t_ns[i + 1] - tr.t_ns[i - 1]) / NS)
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    import gtsam
+
+    return np.asarray(gtsam.Rot3.Logmap(gtsam.Rot3(R)))
+
+
+@pytest.mark.parametrize("centred", [True, False])
+def test_plate_rate_is_within_its_covariance_and_sharper_than_the_gyro(flight, centred):
+    """The body rate for the fix's vehicle acceleration, from the plates around a frame.
+
+    Centred on the frame (smoothing) or extrapolated from the two intervals before it
+    (online). Against the truth's rate relative to the Earth: within its stated covariance
+    (chi-square, 3 DOF), and at least 3x closer than the gyro's over the exposure, whose white
+    noise times the speed is the fix error it removes.
+    """
+    from starfusion.fusion.estimator import StarInertialEstimator
+
+    log, t, obs = flight
+    est = StarInertialEstimator(FusionConfig(), log.imu, NOMINAL_BODY_R_CAM)
+    solved = {k: o for k, o in enumerate(obs) if o is not None}
+    est.attitude_ok = set(solved)
+    body_R_cam = np.asarray(log.truth.metadata["body_R_cam"])
+    W = earth.EARTH_RATE_ECEF_RAD_S
+    chi2, err_plate, err_gyro = [], [], []
+    for k in sorted(solved):
+        # online, the frames after k are not there yet
+        est.frames = solved if centred else {i: o for i, o in solved.items() if i <= k}
+        w_true = _true_cam_rate(log, obs[k].t_ns)
+        # the gyro's rate as an estimator that has not yet found its bias (10 deg/h) sees it
+        w_gyro = body_R_cam.T @ est._exposure_imu(obs[k])[1] - obs[k].ecef_R_cam.T @ W
+        got = est._plate_rate(k, None if centred else w_gyro)
+        if got is None:
+            continue
+        w_cam, cov = got
+        d = w_cam - w_true
+        chi2.append(float(d @ np.linalg.solve(cov, d)))
+        err_plate.append(float(np.linalg.norm(d)))
+        err_gyro.append(float(np.linalg.norm(w_gyro - w_true)))
+    assert len(chi2) > 50  # frames in fast turns are refused by the plate model (> 3 deg/s)
+    assert 1.0 < np.mean(chi2) < 6.0  # chi-square, 3 DOF: 3
+    assert np.percentile(chi2, 99) < 3 * 11.3  # no kink at a turn's start far outside it
+    assert np.median(err_gyro) > 3 * np.median(err_plate)

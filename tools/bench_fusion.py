@@ -182,6 +182,9 @@ def scenario_30min(tmp, grade, seed, minutes, args):
         cal = "off" if FusionConfig(imu_grade=grade).calibrates_gyro else "on"
         r = fuse(log, stamps, obs, FusionConfig(imu_grade=grade, gyro_calibration=cal))
         report_fusion(f"gyro calibration {cal}", log, r)
+        # ablation of the fix's body rate from the plates either side (estimator._plate_rate)
+        r = fuse(log, stamps, obs, FusionConfig(imu_grade=grade, fix_rate="gyro"))
+        report_fusion("fix rate from the gyro", log, r)
     if args.ablation and grade == "tactical":
         tr = FusionConfig(imu_grade=grade, use_fixes=False, use_transport_rate=True)
         for label, cfg, gnss in [("loose (fix factors only)", FusionConfig(imu_grade=grade, coupling="loose"), False),
@@ -216,7 +219,7 @@ def online_floor(log, t_fix_ns, fix_err_m, duration_s, turn_deg=30.0):
     m = float(np.median(fix_err_m[before])) if before.any() else 0.0
     floor = m * math.sqrt(t_turn_s / duration_s)
     print(f"  unknown start: first {turn_deg:.0f} deg heading change at {t_turn_s:.0f} s; single-fix error before it "
-          f"median {m:.0f} m -> online RMS over the flight cannot be below ~{floor:.0f} m (aim 200 m)")
+          f"median {m:.0f} m -> online RMS over the flight of about {floor:.0f} m at best (estimate: median x sqrt(t_turn / T); aim 200 m)")
     return floor
 
 

@@ -66,6 +66,7 @@ from starfusion.fusion.preintegration import (  # noqa: F401 (re-exported)
 COUPLINGS = ("tight", "loose")
 BIAS_MODELS = ("random_walk", "gauss_markov")
 GYRO_CALIBRATION = ("auto", "on", "off")
+FIX_RATES = ("plates", "gyro")
 AUTO_GYRO_CALIBRATION_PPM = 1000.0  # "auto" calibrates gyros with a scale factor of this or more
 # the turn-on bias C's walk, per sqrt(correlation time), in GM sigmas: a chain for O(1) updates;
 # 1e-3 (constant in effect) was measured to make the online estimate diverge from an unknown start
@@ -128,8 +129,8 @@ class FusionConfig:
     use_transport_rate: bool = False  # displacement from the change of zenith (ablation; with use_fixes=False)
     # the gyro's scale factor and symmetric axis error from plate-to-plate rotations, applied as
     # estimated online and in full when smoothing (gyro_calibration.py). "auto": on for gyros
-    # whose scale factor is 0.1 % or more (consumer MEMS: measured 1.9 -> 1.0 km), off for better
-    # ones (tactical: measured no gain on 30 min, worse on 1-2 h flights; docs/fusion.md)
+    # whose scale factor is 0.1 % or more (consumer MEMS: measured 351 -> 306 m), off for better
+    # ones (tactical: better on 30 min, worse on the 1-2 h flights; docs/fusion.md)
     gyro_calibration: str = "auto"
     transport_rate_baseline_s: float = 30.0
     vehicle_accel_sigma_m_s2: float = 0.005  # smooth cruise; raise it for turbulence
@@ -156,6 +157,10 @@ class FusionConfig:
     # many seconds (measured slower than full iSAM2 here, so 0 = full iSAM2)
     fixed_lag_s: float = 0.0
     smoothing_passes: int = 2
+    # the body rate in the fix's vehicle acceleration (w x v): "plates", from the solved frames
+    # around the fix where they are sharper than the gyro (centred when smoothing, extrapolated
+    # from the two before online); "gyro": the gyro over the exposure. docs/fusion.md
+    fix_rate: str = "plates"
 
     @property
     def calibrates_gyro(self) -> bool:
@@ -170,6 +175,8 @@ class FusionConfig:
             raise InputError(f"coupling {self.coupling!r}: pass one of {', '.join(COUPLINGS)}")
         if self.gyro_calibration not in GYRO_CALIBRATION:
             raise InputError(f"gyro_calibration {self.gyro_calibration!r}: pass one of {', '.join(GYRO_CALIBRATION)}")
+        if self.fix_rate not in FIX_RATES:
+            raise InputError(f"fix_rate {self.fix_rate!r}: pass one of {', '.join(FIX_RATES)}")
         if self.bias_model not in BIAS_MODELS:
             raise InputError(f"bias_model {self.bias_model!r}: pass one of {', '.join(BIAS_MODELS)}")
         for name in ("vehicle_accel_sigma_m_s2", "keyframe_interval_s", "gravity_sigma_m_s2", "baro_sigma_m",
@@ -259,6 +266,7 @@ class StarInertialEstimator:
         self._fix_meas: dict[int, _FixMeasurement] = {}
         self._gate_sigma_h: dict[int, float] = {}  # online position sigma each fix was gated with
         self.frames: dict[int, FrameObservation] = {}
+        self.attitude_ok: set[int] = set()  # keyframes whose plate attitude was accepted
         self.t: list[int] = []
         self.frame_used: list[bool] = []
         self.pims: list = []
@@ -334,19 +342,81 @@ class StarInertialEstimator:
         return self.imu.mean(obs.t_ns - half, obs.t_ns + half)
 
     def _fix_point(self, obs: FrameObservation, f: np.ndarray, w: np.ndarray, R: np.ndarray, v: np.ndarray,
-                   b6: np.ndarray, mount_rotvec: np.ndarray, h: float) -> tuple[np.ndarray, float, float]:
-        """Zenith fix (ECEF point at height h) for a given bias, velocity and mount: the measurement function."""
+                   b6: np.ndarray, mount_rotvec: np.ndarray, h: float,
+                   w_ec_cam: np.ndarray | None = None) -> tuple[np.ndarray, float, float]:
+        """Zenith fix (ECEF point at height h) for a given bias, velocity and mount: the measurement function.
+
+        The vehicle's acceleration is taken as the turn of its velocity, w_eb x v, with w_eb the
+        body's rate relative to the Earth: from the gyro (w, less its bias and the Earth rate) or,
+        given w_ec_cam, from the plates on either side of the frame (camera axes).
+        """
         W = earth.EARTH_RATE_ECEF_RAD_S
-        w_eb = w - b6[3:] - R.T @ W
+        R_bc = self.R_bc0 @ gtsam.Rot3.Expmap(mount_rotvec).matrix()
+        w_eb = w - b6[3:] - R.T @ W if w_ec_cam is None else R_bc @ w_ec_cam
         a_ecef = np.cross(R @ w_eb, v) + 2.0 * np.cross(W, v)
         up = f - b6[:3] - R.T @ a_ecef
         g_mag = float(np.linalg.norm(up))
-        up_cam = (self.R_bc0 @ gtsam.Rot3.Expmap(mount_rotvec).matrix()).T @ (up / g_mag)
+        up_cam = R_bc.T @ (up / g_mag)
         lat, lon = earth.latitude_longitude_of_direction(obs.ecef_R_cam @ up_cam)
         return earth.ecef_from_geodetic(lat, lon, h), g_mag, float(np.linalg.norm(w_eb))
 
+    def _plate_rate(self, k: int, gyro_cam: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+        """The camera's rate relative to the Earth at keyframe k from the plates around it (camera axes).
+
+        Centred (smoothing): the mean rate from k-1 to k+1. Online k+1 is not there yet: the
+        rate from k-1 to k extrapolated to k with the change since k-2 -> k-1 (exact for a rate
+        that changes linearly). The covariance propagates the plates' and adds the rate's bend
+        between the two intervals (where it bends, as at a turn's start, a mean or an
+        extrapolation is off by up to about that), less what the plates' own noise puts into
+        the bend. None unless the three frames are solved with accepted attitudes, within 3 s,
+        and the result beats the gyro over the exposure. In steady flight and turns it is ~10x
+        sharper (tactical: ~6e-6 rad/s about the boresight against 6e-5), and times a 60 m/s
+        velocity the gyro's noise alone is ~0.4 mrad (2.4 km) of vertical per fix.
+        gyro_cam: the gyro's rate over the exposure (less the estimated bias, camera axes); an
+        extrapolation more than 3 sigma of the gyro's noise from it is not used (a turn that
+        starts within the last interval bends the rate after the plates saw it).
+        """
+        i0, i1, i2 = (k - 1, k, k + 1) if k + 1 in self.frames else (k - 2, k - 1, k)
+        fr = [self.frames.get(i) for i in (i0, i1, i2)]
+        if any(o is None for o in fr) or not {i0, i1, i2} <= self.attitude_ok:
+            return None
+        a, c, b = fr
+        dt_a, dt_b = (c.t_ns - a.t_ns) / NS, (b.t_ns - c.t_ns) / NS
+        if not (dt_a > 0.0 and dt_b > 0.0 and dt_a + dt_b <= 3.0):
+            return None
+
+        def rate(R0: np.ndarray, R1: np.ndarray, dt: float) -> np.ndarray:
+            return np.asarray(gtsam.Rot3.Logmap(gtsam.Rot3(R0.T @ R1))) / dt
+
+        w_a, w_b = rate(a.ecef_R_cam, c.ecef_R_cam, dt_a), rate(c.ecef_R_cam, b.ecef_R_cam, dt_b)
+        ca, cc, cb = (np.asarray(o.attitude_cov_cam_rad2) for o in (a, c, b))
+        if i1 == k:  # centred: (w_a dt_a + w_b dt_b) / (dt_a + dt_b), the rotation a -> b over its time
+            w = rate(a.ecef_R_cam, b.ecef_R_cam, dt_a + dt_b)
+            coef = np.array([1.0, 0.0, 1.0]) / (dt_a + dt_b)
+            bend_gain = 0.5
+        else:  # extrapolated from the middle of b's interval to its end
+            lam = dt_b / (dt_a + dt_b)
+            w = (1.0 + lam) * w_b - lam * w_a
+            coef = np.array([lam / dt_a, (1.0 + lam) / dt_b + lam / dt_a, (1.0 + lam) / dt_b])
+            bend_gain = 1.0
+        plates = coef[0] ** 2 * ca + coef[1] ** 2 * cc + coef[2] ** 2 * cb
+        bend2 = bend_gain**2 * float(np.sum((w_b - w_a) ** 2))
+        noise2 = bend_gain**2 * float(np.trace(ca / dt_a**2 + cb / dt_b**2 + cc * (1.0 / dt_a + 1.0 / dt_b) ** 2))
+        jitter = math.sqrt(2.0) * self.cfg.frame_time_sigma_s * float(np.linalg.norm(w)) / (dt_a + dt_b)
+        cov = plates + (jitter**2 + max(bend2 - noise2, 0.0)) * np.eye(3)
+        sg = self._gyro_rate_sigma(self.frames[k])
+        if np.max(np.linalg.eigvalsh(cov)) >= sg**2:
+            return None
+        if i1 != k and (gyro_cam is None or np.linalg.norm(w - gyro_cam) > 3.0 * sg):
+            return None
+        return w, cov
+
+    def _gyro_rate_sigma(self, obs: FrameObservation) -> float:
+        """The white noise of the gyro's mean rate over the frame's exposure (rad/s)."""
+        return self.noise.gyro_noise_rad_s_rt_hz / math.sqrt(max(obs.exposure_s, 0.05))
+
     def _fix_measurement(self, obs: FrameObservation, R: np.ndarray, p: np.ndarray, v: np.ndarray, bias,
-                         M_hat: np.ndarray) -> "_FixMeasurement | None":
+                         M_hat: np.ndarray, plate_rate: tuple[np.ndarray, np.ndarray] | None = None) -> "_FixMeasurement | None":
         """The frame's zenith fix linearised at the estimate (bias, velocity, mount): the measurement function.
 
         The vertical is the accelerometer's over the exposure minus the
@@ -363,19 +433,27 @@ class StarInertialEstimator:
         _, _, h = earth.geodetic_from_ecef(p)
         b6 = np.r_[bias.accelerometer(), bias.gyroscope()]
         m0 = np.asarray(gtsam.Rot3.Logmap(gtsam.Rot3(M_hat)))
-        p0, g_mag, rate = self._fix_point(obs, f, w, R, v, b6, m0, float(h))
+        w_cam, w_cov = plate_rate if plate_rate is not None else (None, None)
+        p0, g_mag, rate = self._fix_point(obs, f, w, R, v, b6, m0, float(h), w_cam)
         if g_mag < 1.0:
             return None
         E = _enu_basis(p0)[:, :2]  # east, north at the fix
         J = np.zeros((2, 12))  # columns: velocity (3), bias acc+gyro (6), mount (3)
         for j, (step, which) in enumerate([(0.1, "v")] * 3 + [(1e-4, "b")] * 6 + [(1e-5, "m")] * 3):
+            if which == "b" and j >= 6 and w_cam is not None:
+                continue  # the plates' rate has no gyro bias in it
             dv, db, dm = np.zeros(3), np.zeros(6), np.zeros(3)
             {"v": dv, "b": db, "m": dm}[which][(j if j < 3 else j - 3 if j < 9 else j - 9)] = step
-            pj = self._fix_point(obs, f, w, R, v + dv, b6 + db, m0 + dm, float(h))[0]
+            pj = self._fix_point(obs, f, w, R, v + dv, b6 + db, m0 + dm, float(h), w_cam)[0]
             J[:, j] = E.T @ (pj - p0) / step
         re = 6_371_000.0
-        turn = rate * float(np.linalg.norm(v))
-        sa = math.hypot(self.cfg.vehicle_accel_sigma_m_s2, 0.05 * turn)
+        speed = float(np.linalg.norm(v))
+        turn = rate * speed
+        if w_cov is None:
+            sw = self._gyro_rate_sigma(obs)
+        else:
+            sw = math.sqrt(max(float(np.max(np.linalg.eigvalsh(w_cov))), 0.0))
+        sa = math.sqrt(self.cfg.vehicle_accel_sigma_m_s2**2 + (0.05 * turn) ** 2 + (sw * speed) ** 2)
         sn = self.noise.accel_noise_m_s2_rt_hz / math.sqrt(max(obs.exposure_s, 0.05))
         plate = math.sqrt(max(np.trace(obs.attitude_cov_cam_rad2[:2, :2]) / 2.0, 0.0))
         sig_h = re * math.sqrt((sa / g_mag) ** 2 + (sn / g_mag) ** 2 + plate**2)
@@ -389,7 +467,13 @@ class StarInertialEstimator:
         position sigma at its keyframe) against the current smoothed estimate instead of the
         prediction it was refused by.
         """
-        fm = self._fix_measurement(obs, R, p, v, bias, M_hat)
+        rate = None
+        if self.cfg.fix_rate == "plates":
+            m = self._exposure_imu(obs)
+            R_bc = self.R_bc0 @ M_hat
+            gyro_cam = None if m is None else R_bc.T @ (m[1] - bias.gyroscope() - R.T @ earth.EARTH_RATE_ECEF_RAD_S)
+            rate = self._plate_rate(k, gyro_cam)
+        fm = self._fix_measurement(obs, R, p, v, bias, M_hat, rate)
         if fm is None:
             return None
         if gate or gate_smoothed:
@@ -547,15 +631,25 @@ class StarInertialEstimator:
         """The frame's attitude and fix factors; False if its plate attitude was refused (a false match?)."""
         cur = self.current
         accepted = True
-        R, p, v, bias, Mh = cur["pose"].rotation().matrix(), np.asarray(cur["pose"].translation()), cur["v"], cur["bias"], cur["M"]
-        if self.cfg.coupling == "tight":
+        R, Mh = cur["pose"].rotation().matrix(), cur["M"]
+        if self.cfg.coupling == "loose":
+            self.attitude_ok.add(k)  # no attitude gate: every solved frame's plate counts
+        else:
             m = self.imu.mean(obs.t_ns - NS // 20, obs.t_ns + NS // 20)
             omega = float(np.linalg.norm(m[1])) if m is not None else 0.0
             af = self._attitude_factor(k, obs, R, Mh, omega)
             accepted = af is not None
             if af is not None:
+                self.attitude_ok.add(k)
                 graph.add(af)
                 self.graph.add(af)
+        self._add_fix_factors(k, obs, cur, graph, gate)
+        return accepted
+
+    def _add_fix_factors(self, k: int, obs: FrameObservation, state: dict, graph, gate: bool) -> None:
+        """The frame's fix (and transport-rate) factors, linearised at ``state``, the estimate at keyframe k."""
+        R, p, v, bias, Mh = (state["pose"].rotation().matrix(), np.asarray(state["pose"].translation()), state["v"],
+                             state["bias"], state["M"])
         if self.cfg.use_fixes or self.cfg.use_transport_rate:
             ff = self._fix_factor(k, obs, R, p, v, bias, Mh, gate)
             if ff is not None and self.cfg.use_fixes:
@@ -567,7 +661,6 @@ class StarInertialEstimator:
                 self.transport_factor_index[k] = self.graph.size()
                 graph.add(tf)
                 self.graph.add(tf)
-        return accepted
 
     def _add_baro(self, k: int, t_ns: int, graph) -> None:
         b = self._baro_near(t_ns)
@@ -748,6 +841,7 @@ class StarInertialEstimator:
             return
         del self.t[k:], self.frame_used[k:], self.frame_index[k:]
         self.frames = {i: o for i, o in self.frames.items() if i < k}
+        self.attitude_ok = {i for i in self.attitude_ok if i < k}
         dropped = {X(k), V(k), B(k), M(k), Z(k), G(k - 1), C(k)}
         keep = gtsam.NonlinearFactorGraph()
         moved = {}
