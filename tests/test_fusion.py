@@ -268,19 +268,13 @@ def test_gyro_calibration_on_and_off(flight, clean):
 
 def _true_cam_rate(log, t_ns: int) -> np.ndarray:
     """The camera's rate relative to the Earth at t (camera axes), from the 50 Hz truth."""
-    from starfusion.strapdown import matrix_from_quat_wxyz
+    from starfusion.strapdown import matrix_from_quat_wxyz, so3_log
 
     tr = log.truth
     body_R_cam = np.asarray(tr.metadata["body_R_cam"])
     i = int(np.searchsorted(tr.t_ns, t_ns))
     Ra, Rb = (matrix_from_quat_wxyz(tr.ecef_quat_wxyz_body[j][None])[0] @ body_R_cam for j in (i - 1, i + 1))
-    return _rotvec(Ra.T @ Rb) / ((tr.t_ns[i + 1] - tr.t_ns[i - 1]) / NS)
-
-
-def _rotvec(R: np.ndarray) -> np.ndarray:
-    import gtsam
-
-    return np.asarray(gtsam.Rot3.Logmap(gtsam.Rot3(R)))
+    return so3_log(Ra.T @ Rb) / ((tr.t_ns[i + 1] - tr.t_ns[i - 1]) / NS)
 
 
 @pytest.mark.parametrize("centred", [True, False])

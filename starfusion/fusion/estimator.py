@@ -415,13 +415,14 @@ class StarInertialEstimator:
         """The white noise of the gyro's mean rate over the frame's exposure (rad/s)."""
         return self.noise.gyro_noise_rad_s_rt_hz / math.sqrt(max(obs.exposure_s, 0.05))
 
-    def _fix_measurement(self, obs: FrameObservation, R: np.ndarray, p: np.ndarray, v: np.ndarray, bias,
-                         M_hat: np.ndarray, plate_rate: tuple[np.ndarray, np.ndarray] | None = None) -> "_FixMeasurement | None":
-        """The frame's zenith fix linearised at the estimate (bias, velocity, mount): the measurement function.
+    def _fix_measurement(self, k: int, obs: FrameObservation, R: np.ndarray, p: np.ndarray, v: np.ndarray, bias,
+                         M_hat: np.ndarray) -> "_FixMeasurement | None":
+        """Keyframe k's zenith fix linearised at the estimate (bias, velocity, mount): the measurement function.
 
         The vertical is the accelerometer's over the exposure minus the
-        estimate's bias, Coriolis and centripetal (gyro x velocity) terms, so
-        the fix is a function of bias, velocity and mount: J carries that
+        estimate's bias, Coriolis and centripetal (body rate x velocity; the rate
+        from the plates around the frame where they are sharper, ``_plate_rate``)
+        terms, so the fix is a function of bias, velocity and mount: J carries that
         dependence (finite differences at the estimate). sigma_h: its white
         part per horizontal axis (vehicle acceleration the correction misses,
         accelerometer noise over the exposure, plate noise).
@@ -433,6 +434,10 @@ class StarInertialEstimator:
         _, _, h = earth.geodetic_from_ecef(p)
         b6 = np.r_[bias.accelerometer(), bias.gyroscope()]
         m0 = np.asarray(gtsam.Rot3.Logmap(gtsam.Rot3(M_hat)))
+        plate_rate = None
+        if self.cfg.fix_rate == "plates":
+            gyro_cam = (self.R_bc0 @ M_hat).T @ (w - b6[3:] - R.T @ earth.EARTH_RATE_ECEF_RAD_S)
+            plate_rate = self._plate_rate(k, gyro_cam)
         w_cam, w_cov = plate_rate if plate_rate is not None else (None, None)
         p0, g_mag, rate = self._fix_point(obs, f, w, R, v, b6, m0, float(h), w_cam)
         if g_mag < 1.0:
@@ -467,13 +472,7 @@ class StarInertialEstimator:
         position sigma at its keyframe) against the current smoothed estimate instead of the
         prediction it was refused by.
         """
-        rate = None
-        if self.cfg.fix_rate == "plates":
-            m = self._exposure_imu(obs)
-            R_bc = self.R_bc0 @ M_hat
-            gyro_cam = None if m is None else R_bc.T @ (m[1] - bias.gyroscope() - R.T @ earth.EARTH_RATE_ECEF_RAD_S)
-            rate = self._plate_rate(k, gyro_cam)
-        fm = self._fix_measurement(obs, R, p, v, bias, M_hat, rate)
+        fm = self._fix_measurement(k, obs, R, p, v, bias, M_hat)
         if fm is None:
             return None
         if gate or gate_smoothed:
