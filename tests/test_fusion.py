@@ -197,6 +197,31 @@ def test_wild_plate_solution_is_rejected_not_followed(flight, clean):
     assert np.max(np.abs(err - err_clean)) < 200.0
 
 
+def test_unusable_plate_solutions_are_refused_with_a_warning(flight, clean):
+    """A NaN covariance, a non-rotation attitude and a negative covariance (the first frame among
+    them): each refused as unsolved with a warning naming the problem, the track as without them."""
+    log, t, obs = flight
+    solved = [i for i in range(len(obs)) if obs[i] is not None]
+    obs2 = list(obs)
+    mid, late = solved[len(solved) // 2], solved[-10]
+    bad = {solved[0]: dict(attitude_cov_cam_rad2=np.full((3, 3), np.nan)),
+           mid: dict(ecef_R_cam=2.0 * obs[mid].ecef_R_cam),
+           late: dict(attitude_cov_cam_rad2=-np.eye(3) * 1e-10)}
+    for i, change in bad.items():
+        obs2[i] = dataclasses.replace(obs[i], **change)
+    with pytest.warns(FusionWarning) as record:
+        res = _run(log, t, obs2)
+    text = " ".join(str(w.message) for w in record)
+    for problem in ("not a finite 3x3 matrix", "not a finite 3x3 rotation", "not symmetric positive definite"):
+        assert problem in text
+    assert res.frames_used <= clean.frames_used - 3
+    err = _horizontal_error_m(log, res.smoothed)
+    assert np.all(np.isfinite(err)) and np.all(np.isfinite(res.smoothed.cov_position_ecef_m2))
+    rms, rms_clean = (float(np.sqrt(np.mean(e**2))) for e in (err, _horizontal_error_m(log, clean.smoothed)))
+    # the start moves to the next frame's raw fix (measured 21.2 vs 20.5 km on this turnless 4 min)
+    assert abs(rms - rms_clean) < 2000.0
+
+
 def test_no_solvable_frame_is_a_clear_error(flight):
     from starfusion.errors import InputError
 

@@ -47,6 +47,7 @@ from gtsam.symbol_shorthand import B, C, G, M, V, X, Z
 from starfusion import earth
 from starfusion.errors import InputError
 from starfusion.fusion import factors
+from starfusion.fusion.frozen import FrozenFactors
 from starfusion.fusion.gyro_calibration import GyroScaleCalibrator, GyroScaleEstimate
 from starfusion.fusion.preintegration import (  # noqa: F401 (re-exported)
     NS,
@@ -275,6 +276,7 @@ class StarInertialEstimator:
         else:
             self.smoother = None
         self.isam = gtsam.ISAM2(_isam_params())
+        self._frozen = FrozenFactors()
         self.online_rows: list[tuple] = []
         self.fixes_rejected = 0
         self.attitudes_rejected = 0
@@ -675,13 +677,34 @@ class StarInertialEstimator:
         self.graph.add(f)
 
     def _update(self, graph, values, stamps: dict[int, int]) -> None:
-        if self.smoother is not None:
+        # custom factors frozen at their own values: evaluated inside iSAM2 each would copy the
+        # whole graph's Values, O(states) per step (frozen.py)
+        src = self.smoother if self.smoother is not None else self.isam
+        self._frozen.update(self._isam_update, src.getLinearizationPoint, graph, values, stamps)
+
+    def _isam_update(self, graph, values, stamps: dict[int, int], remove: list[int],
+                     last: list[int] | None = None) -> tuple[list[int], list[int]]:
+        """One iSAM2 (or fixed-lag) update: the indices the new factors got, and the keys it marked.
+
+        last: keys to eliminate last (the newest states) instead of iSAM2's default, the keys
+        of the new factors: refrozen factors are on old states, which would otherwise go to the
+        top of the Bayes tree, and every later step would re-eliminate down to them (measured:
+        the consumer flight's online run 5x slower).
+        """
+        if self.smoother is not None:  # orders by time itself
             ts = gtsam.FixedLagSmootherKeyTimestampMap()
             for key, t in stamps.items():
                 ts.insert((key, t / NS))
-            self.smoother.update(graph, values, ts)
+            self.smoother.update(graph, values, ts, remove)
+            result = self.smoother.getISAM2Result()
+        elif last:
+            groups = gtsam.KeyGroupMap()
+            for key in last:
+                groups.insert2(key, 1)
+            result = self.isam.update(graph, values, remove, groups)
         else:
-            self.isam.update(graph, values)
+            result = self.isam.update(graph, values, remove)
+        return list(result.getNewFactorsIndices()), list(result.getMarkedKeys())
 
     def _estimate(self, k: int) -> tuple:
         src = self.smoother if self.smoother is not None else self.isam
@@ -907,7 +930,10 @@ class StarInertialEstimator:
         bayes_tree = graph.linearize(values).eliminateMultifrontal(ordering, gtsam.EliminateQR)
 
         def marginal_cov(key: int) -> np.ndarray:
-            R_inv = np.linalg.inv(bayes_tree.marginalFactor(key, gtsam.EliminateQR).R())
+            # R() is a view into the conditional's memory: copied while the conditional is alive
+            # (read after it was freed, it was garbage now and then: "overflow in matmul", inf)
+            conditional = bayes_tree.marginalFactor(key, gtsam.EliminateQR)
+            R_inv = np.linalg.inv(np.array(conditional.R()))
             return R_inv @ R_inv.T
 
         rows = []
@@ -1002,6 +1028,26 @@ def _rows_to_trajectory(name: str, rows: list[tuple]) -> Trajectory:
                       np.asarray(cols[4]), np.asarray(cols[5]), np.asarray(cols[6]), np.asarray(cols[7], dtype=bool))
 
 
+def _usable(obs: FrameObservation | None, warn: Callable[[str], None]) -> FrameObservation | None:
+    """The observation, or None (the frame counts as unsolved) if its attitude or covariance cannot be used."""
+    if obs is None:
+        return None
+    R = np.asarray(obs.ecef_R_cam, dtype=np.float64)
+    C = np.asarray(obs.attitude_cov_cam_rad2, dtype=np.float64)
+    problem = None
+    if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.allclose(R.T @ R, np.eye(3), atol=1e-6):
+        problem = "its attitude ecef_R_cam is not a finite 3x3 rotation matrix"
+    elif C.shape != (3, 3) or not np.all(np.isfinite(C)):
+        problem = "its attitude covariance is not a finite 3x3 matrix (NaN or inf)"
+    elif not np.allclose(C, C.T, rtol=1e-6, atol=1e-30) or np.min(np.linalg.eigvalsh(0.5 * (C + C.T))) <= 0.0:
+        problem = "its attitude covariance is not symmetric positive definite"
+    if problem is None:
+        return obs
+    warn(f"frame at t={obs.t_ns} ns refused: {problem}; it is treated as unsolved "
+         "(pass a rotation matrix and a finite positive-definite covariance in rad^2)")
+    return None
+
+
 def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_nominal: np.ndarray,
                config: FusionConfig = FusionConfig(), *, baro=None, smooth: bool = True,
                known_start: Callable[[int], KnownState | None] | None = None,
@@ -1033,7 +1079,7 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
     start = None
     for n, i in enumerate(inside):
         t0 = time.perf_counter()
-        obs = observe(i, None)
+        obs = _usable(observe(i, None), est._warn)
         timing["solve_s"] += time.perf_counter() - t0
         if obs is not None:
             t1 = time.perf_counter()
@@ -1064,7 +1110,7 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
             up_body = R.T @ earth.ecef_R_enu(float(lat), float(lon))[:, 2]
             up_cam = (est.R_bc0 @ cur["M"]).T @ up_body
             t0 = time.perf_counter()
-            obs = observe(frame_at[t], up_cam)
+            obs = _usable(observe(frame_at[t], up_cam), est._warn)
             timing["solve_s"] += time.perf_counter() - t0
         t1 = time.perf_counter()
         n_rows = len(est.online_rows)

@@ -1,0 +1,126 @@
+"""Python (custom) factors without the O(graph) cost of gtsam's CustomFactor.
+
+gtsam's Python ``CustomFactor`` hands its callback a *copy* of the Values it is
+evaluated at. Inside iSAM2, or a whole-graph ``linearize``, that is the whole
+graph's Values, so each evaluation costs O(states): py-spy measured 87 % of a
+2 h online run in that copy, and the online estimator fell to 16x real time.
+
+``FrozenFactors``: custom factors enter iSAM2 linearised on their own values (a
+``LinearContainerFactor``, pure C++), at iSAM2's linearisation point, and are
+linearised again when iSAM2 relinearises one of their variables. (The batch
+smoother keeps them as they are: evaluating them on their own values there was
+measured slower, 9.9-10.5 s against 8.1-8.5 s for 30 min.)
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import gtsam
+
+# value type of each key symbol of the star-inertial graph
+_VALUE_GETTERS = {
+    "x": "atPose3", "v": "atVector", "b": "atConstantBias", "g": "atPoint3",
+    "m": "atRot3", "z": "atVector", "c": "atConstantBias",
+}
+
+
+def _symbol(key: int) -> str:
+    return chr(gtsam.Symbol(key).chr())
+
+
+def value_of(source, key: int):
+    """The value of ``key`` from a Values (``at*``) or an iSAM2 / fixed-lag smoother (``calculateEstimate*``)."""
+    name = _VALUE_GETTERS[_symbol(key)]
+    if isinstance(source, gtsam.Values):
+        return getattr(source, name)(key)
+    return getattr(source, name.replace("at", "calculateEstimate", 1))(key)
+
+
+def local_values(keys, *sources) -> gtsam.Values:
+    """A Values with just ``keys``, each from the first source that has it (Values first, then an estimator)."""
+    out = gtsam.Values()
+    for key in keys:
+        for src in sources:
+            if not isinstance(src, gtsam.Values) or src.exists(key):
+                out.insert(key, value_of(src, key))
+                break
+    return out
+
+
+def frozen(factor: gtsam.NonlinearFactor, lin_values: gtsam.Values) -> gtsam.NonlinearFactor:
+    """A custom factor as a linear factor about ``lin_values``; built-in factors pass through."""
+    if not isinstance(factor, gtsam.CustomFactor):
+        return factor
+    return gtsam.LinearContainerFactor(factor.linearize(lin_values), lin_values)
+
+
+# update(graph, values, stamps, remove factor indices, keys to eliminate last) -> (new factor indices, marked keys)
+Update = Callable[..., tuple[list[int], list[int]]]
+
+
+class FrozenFactors:
+    """The custom factors of an iSAM2 estimator, each frozen at iSAM2's own linearisation point.
+
+    iSAM2 linearises a factor when it is added, at its linearisation point ``theta``,
+    and again whenever it relinearises one of the factor's variables (which also
+    resets a robust loss's weight). A frozen factor does the same: linearised at
+    theta when added, and again at the new theta, in an update of its own, after
+    iSAM2 has moved theta for one of its variables (iSAM2 marks every key it
+    relinearises). Extrapolating it linearly instead is not enough: the Pose3 chart
+    couples rotation and translation, and after an unknown start's 250 km, 2 deg
+    relinearisation a barometer factor was off by 36 sigma (measured: the consumer
+    flight's online sigma collapsed from 20 km to 30 m and the estimate diverged).
+    """
+
+    def __init__(self):
+        self._entries: dict[int, tuple[gtsam.CustomFactor, gtsam.Values]] = {}  # iSAM2 index -> (factor, theta)
+        self._by_key: dict[int, set[int]] = {}  # key -> iSAM2 indices of the frozen factors on it
+
+    def update(self, update: Update, theta: Callable[[], gtsam.Values], graph: gtsam.NonlinearFactorGraph,
+               values: gtsam.Values, stamps: dict) -> None:
+        """``update`` (see Update) with the custom factors of ``graph`` frozen; ``theta()``: the
+        estimator's linearisation point; ``values``: the new states, kept last in the refreeze."""
+        online = gtsam.NonlinearFactorGraph()
+        added = []
+        for i in range(graph.size()):
+            f = graph.at(i)
+            if isinstance(f, gtsam.CustomFactor):
+                lin = local_values(f.keys(), values, theta())
+                added.append((online.size(), f, lin))
+                f = frozen(f, lin)
+            online.add(f)
+        indices, marked = update(online, values, stamps, [])
+        for i, f, lin in added:
+            self._add(indices[i], f, lin)
+        # one more update at most: iSAM2's next relinearisation check is relinearizeSkip updates away
+        stale = self._relinearised(theta(), marked)
+        if stale:
+            again, entries = gtsam.NonlinearFactorGraph(), []
+            for index in stale:
+                f, _ = self._remove(index)
+                lin = local_values(f.keys(), theta())
+                entries.append((f, lin))
+                again.add(frozen(f, lin))
+            indices, _ = update(again, gtsam.Values(), {}, stale, list(values.keys()))
+            for index, (f, lin) in zip(indices, entries):
+                self._add(index, f, lin)
+
+    def _add(self, index: int, f: gtsam.CustomFactor, lin: gtsam.Values) -> None:
+        self._entries[index] = (f, lin)
+        for key in lin.keys():
+            self._by_key.setdefault(key, set()).add(index)
+
+    def _remove(self, index: int) -> tuple[gtsam.CustomFactor, gtsam.Values]:
+        entry = self._entries.pop(index)
+        for key in entry[1].keys():
+            self._by_key[key].discard(index)
+        return entry
+
+    def _relinearised(self, theta: gtsam.Values, marked) -> list[int]:
+        """The frozen factors on a marked key that are no longer at iSAM2's linearisation point."""
+        candidates = set()
+        for key in marked:
+            candidates |= self._by_key.get(key, set())
+        return sorted(i for i in candidates
+                      if not self._entries[i][1].equals(local_values(self._entries[i][1].keys(), theta), 0.0))
