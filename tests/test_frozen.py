@@ -23,9 +23,9 @@ def _track():
 
 
 def _steps(prediction_error_m: float):
-    """Per step: new factors (odometry, barometer, a position fix every 5 s) and new values.
+    """Per step: new factors (odometry, barometer, a position fix at the truth) and new values.
 
-    The first pose is predicted ``prediction_error_m`` east of the truth; the fixes pull it back.
+    Every pose is predicted ``prediction_error_m`` east of the truth; the fixes pull it back.
     """
     truth, E = _track()
     shift = E @ np.array([prediction_error_m, 0.0, 0.0])
