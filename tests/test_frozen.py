@@ -121,16 +121,17 @@ def test_frozen_factors_reach_isam2_without_their_callbacks():
     assert not any(isinstance(factors_in_isam.at(i), gtsam.CustomFactor) for i in range(factors_in_isam.size()))
 
 
-def test_local_values_prefers_new_values_then_the_estimator():
+def test_local_values_prefers_new_values_then_the_linearisation_point():
     isam = gtsam.ISAM2(_isam_params())
     truth, _ = _track()
     g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    v.insert(X(0), truth[0])
-    g.add(gtsam.PriorFactorPose3(X(0), truth[0], gtsam.noiseModel.Isotropic.Sigma(6, 1.0)))
+    for k in (0, 1):
+        v.insert(X(k), truth[2 * k])  # iSAM2 holds X(1) at truth[2]
+        g.add(gtsam.PriorFactorPose3(X(k), truth[2 * k], gtsam.noiseModel.Isotropic.Sigma(6, 1.0)))
     isam.update(g, v)
     new = gtsam.Values()
     new.insert(X(1), truth[1])
-    lin = local_values([X(0), X(1)], new, isam)
+    lin = local_values([X(0), X(1)], new, isam.getLinearizationPoint())
     assert lin.size() == 2
     assert np.allclose(np.asarray(lin.atPose3(X(1)).translation()), np.asarray(truth[1].translation()))
     assert np.allclose(np.asarray(lin.atPose3(X(0)).translation()), np.asarray(truth[0].translation()))

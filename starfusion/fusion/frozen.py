@@ -29,22 +29,13 @@ def _symbol(key: int) -> str:
     return chr(gtsam.Symbol(key).chr())
 
 
-def value_of(source, key: int):
-    """The value of ``key`` from a Values (``at*``) or an iSAM2 / fixed-lag smoother (``calculateEstimate*``)."""
-    name = _VALUE_GETTERS[_symbol(key)]
-    if isinstance(source, gtsam.Values):
-        return getattr(source, name)(key)
-    return getattr(source, name.replace("at", "calculateEstimate", 1))(key)
-
-
-def local_values(keys, *sources) -> gtsam.Values:
-    """A Values with just ``keys``, each from the first source that has it (Values first, then an estimator)."""
+def local_values(keys, *sources: gtsam.Values) -> gtsam.Values:
+    """A Values with just ``keys``, each from the first of ``sources`` that has it."""
     out = gtsam.Values()
     for key in keys:
-        for src in sources:
-            if not isinstance(src, gtsam.Values) or src.exists(key):
-                out.insert(key, value_of(src, key))
-                break
+        getter = _VALUE_GETTERS[_symbol(key)]
+        src = next(src for src in sources if src.exists(key))
+        out.insert(key, getattr(src, getter)(key))
     return out
 
 
