@@ -335,6 +335,8 @@ def _add_simulate(sub) -> None:
     p.add_argument("--frame-jitter-s", type=float, default=0.001)
     p.add_argument("--deflection-arcsec", default="0,0", help="deflection of the vertical xi(north),eta(east)")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--turbulence-m-s2", type=float, default=0.0,
+                   help="RMS gust acceleration along, across and up, each (m/s^2; periods 2-30 s); 0 = calm air")
     p.add_argument("--workers", type=int, default=2, help="frame-rendering processes")
     p.add_argument("--baro-rate-hz", type=float, default=10.0, help="barometer (/baro) rate; 0 = no barometer")
     p.add_argument("--baro-noise-pa", type=float, default=3.0, help="barometer white noise, 1-sigma per sample (Pa)")
@@ -365,7 +367,7 @@ def _cmd_simulate(args) -> int:
         imu_grade=args.imu_grade, imu_rate_hz=args.imu_rate_hz, frame_rate_hz=args.frame_rate_hz,
         exposure_s=args.exposure_s, binning=args.binning, frame_format=args.frame_format, cloud_gaps=tuple(gaps),
         clock_offset_s=args.clock_offset_s, frame_jitter_s=args.frame_jitter_s, deflection_xi_arcsec=xi,
-        deflection_eta_arcsec=eta, seed=args.seed, workers=args.workers,
+        deflection_eta_arcsec=eta, seed=args.seed, workers=args.workers, turbulence_m_s2=args.turbulence_m_s2,
         baro_rate_hz=args.baro_rate_hz, baro_noise_pa=args.baro_noise_pa,
         baro_offset_sigma_m=args.baro_offset_sigma_m, baro_drift_m_per_h=args.baro_drift_m_per_h,
     )
@@ -428,7 +430,10 @@ def _fusion_args(p) -> None:
     p.add_argument("--coupling", choices=("tight", "loose"), default="tight",
                    help="tight: plate attitudes and zenith fixes as factors; loose: zenith fixes only")
     p.add_argument("--vehicle-accel-sigma", type=float, default=0.005,
-                   help="1-sigma (m/s^2) of vehicle acceleration the fix's correction does not model (more in turbulence)")
+                   help="1-sigma (m/s^2) of vehicle acceleration the fix's correction does not model (turbulence, "
+                        "speed changes): the start; the fixes' residuals estimate it unless --no-estimate-vehicle-accel")
+    p.add_argument("--estimate-vehicle-accel", action=argparse.BooleanOptionalAction, default=True,
+                   help="estimate that sigma from the fixes' residuals, online and when smoothing (default: on)")
     p.add_argument("--keyframe-interval-s", type=float, default=1.0, help="state spacing across frame gaps")
     p.add_argument("--bias-model", choices=("random_walk", "gauss_markov"), default="random_walk",
                    help="IMU bias in-run: random walk (default), or Gauss-Markov about an estimated turn-on bias "
@@ -445,6 +450,7 @@ def _fusion_config(args, **kw):
 
     return FusionConfig(imu_grade=args.imu_grade, coupling=args.coupling,
                         vehicle_accel_sigma_m_s2=args.vehicle_accel_sigma,
+                        estimate_vehicle_accel=args.estimate_vehicle_accel,
                         keyframe_interval_s=args.keyframe_interval_s, bias_model=args.bias_model,
                         gyro_calibration=args.gyro_calibration, **kw)
 

@@ -315,6 +315,30 @@ def test_trajectories_are_deterministic_for_a_seed():
     assert a.latitude_deg[0] == pytest.approx(10.0, abs=1e-12) and a.height_m[0] == pytest.approx(0.0, abs=1e-6)
 
 
+def test_turbulence_adds_gusts_of_the_asked_rms_to_the_calm_flight():
+    """Gusts on top of the calm plan: the same segments, accelerations off by the asked RMS per axis.
+
+    Eight sinusoids per axis with amplitudes set for the RMS: over 600 s (20+ periods of the
+    slowest) the sample RMS is within 20 % of it. The gusts' displacement stays metres (the
+    flight is the calm one), and kinematics stay consistent (velocity's derivative is the
+    acceleration, to the 0.1 s spline's accuracy).
+    """
+    calm = make_trajectory("fixed_wing", 600.0, 47.0, 8.0, 30.0, seed=3, t0_utc_ns=T0_NS)
+    gusty = make_trajectory("fixed_wing", 600.0, 47.0, 8.0, 30.0, seed=3, t0_utc_ns=T0_NS, turbulence_m_s2=0.05)
+    assert calm.segments == gusty.segments
+    t = np.arange(0.0, 600.0, 0.1)
+    a, b = calm.sample(t), gusty.sample(t)
+    da = b.acceleration_ecef_m_s2 - a.acceleration_ecef_m_s2
+    assert np.sqrt(np.mean(np.sum(da**2, axis=1)) / 3) == pytest.approx(0.05, rel=0.2)
+    assert np.max(np.linalg.norm(b.position_ecef_m - a.position_ecef_m, axis=1)) < 30.0
+    fd = (b.velocity_ecef_m_s[2:] - b.velocity_ecef_m_s[:-2]) / 0.2
+    assert np.max(np.abs(fd - b.acceleration_ecef_m_s2[1:-1])) < 0.01
+    same = make_trajectory("fixed_wing", 600.0, 47.0, 8.0, 30.0, seed=3, t0_utc_ns=T0_NS, turbulence_m_s2=0.0)
+    assert np.array_equal(same.sample(t).position_ecef_m, a.position_ecef_m)
+    with pytest.raises(InputError, match="turbulence_m_s2=-1.0 is outside"):
+        make_trajectory("fixed_wing", 60.0, 47.0, 8.0, 0.0, seed=1, t0_utc_ns=T0_NS, turbulence_m_s2=-1.0)
+
+
 # --- strapdown ----------------------------------------------------------------------------
 
 

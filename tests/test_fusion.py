@@ -26,17 +26,20 @@ NS = 1_000_000_000
 DURATION_S = 240.0
 
 
-@pytest.fixture(scope="module")
-def flight(tmp_path_factory):
-    path = tmp_path_factory.mktemp("fusion") / "flight.mcap"
+def _flight(path, seed: int, **kw):
+    """A fixed-wing flight of DURATION_S with modelled frames every second: (log, stamps, observations)."""
     simulate_flight(SimulationConfig(profile="fixed_wing", duration_s=DURATION_S, frame_rate_hz=0, imu_grade="tactical",
-                                     truth_rate_hz=50, seed=31), path, progress=None)
+                                     truth_rate_hz=50, seed=seed, **kw), path, progress=None)
     log = read_flight_log(path)
-    rng = np.random.default_rng(31)
+    rng = np.random.default_rng(seed)
     t0 = int(log.imu.t_ns[0])
     t_true = np.arange(t0 + NS // 2, int(log.imu.t_ns[-1]) - NS // 2, NS, dtype=np.int64)
-    obs = modelled_observations(log, t_true, rng)
-    return log, t_true, obs
+    return log, t_true, modelled_observations(log, t_true, rng)
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    return _flight(tmp_path_factory.mktemp("fusion") / "flight.mcap", 31)
 
 
 def _run(log, stamps, obs, imu=None, cfg=FusionConfig(), smooth=True):
@@ -57,6 +60,34 @@ def _horizontal_error_m(log, traj) -> np.ndarray:
 def clean(flight):
     log, t, obs = flight
     return _run(log, t, obs)
+
+
+def test_vehicle_acceleration_is_estimated_from_the_fixes_residuals(flight, clean, tmp_path):
+    """Calm air and gusts of 0.03 m/s^2 RMS per axis: the fixes' residuals tell them apart.
+
+    The fix's correction (turn x velocity) misses the along-track gust entirely and part of
+    the rest, and the plates' rate spreads the bend of the gusts into the modelled part of its
+    sigma, so the estimate is a share of the gusts' RMS: between 0.3 and 1.5 of it (smoothed,
+    and online from a known start). In calm air
+    the residuals are within the modelled rest (plate and rate noise): a few 1e-4 m/s^2 at
+    most. Not estimated, the configured 0.005 stays and nothing is reported.
+    """
+    from starfusion.fusion.flightlog_fusion import known_start_from_gnss
+
+    gusty = _flight(tmp_path / "gusty.mcap", 31, turbulence_m_s2=0.03)
+    res = _run(*gusty)
+    # online the estimate comes from the fixes' offsets from the prediction, whose own sigma is
+    # kilometres for minutes from an unknown start: the GNSS start makes it sharp in 4 minutes
+    log, t, obs = gusty
+    known = run_fusion(log.imu, t, lambda i, up: obs[i], NOMINAL_BODY_R_CAM, FusionConfig(), baro=baro_heights(log),
+                       known_start=known_start_from_gnss(log))
+    for va in (known.vehicle_accel_online, res.vehicle_accel_smoothed, known.vehicle_accel_smoothed):
+        assert va is not None and 0.3 * 0.03 < va.sigma < 1.5 * 0.03
+        assert va.mean_chi2 == pytest.approx(2.0, abs=1e-3) and va.used >= 50
+    calm = clean.vehicle_accel_smoothed
+    assert calm is not None and calm.sigma < 0.1 * res.vehicle_accel_smoothed.sigma
+    fixed = _run(*gusty, cfg=FusionConfig(estimate_vehicle_accel=False))
+    assert fixed.vehicle_accel_online is None and fixed.vehicle_accel_smoothed is None
 
 
 def test_fusion_beats_single_fixes_and_is_consistent(flight, clean):

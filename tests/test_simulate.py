@@ -4,6 +4,8 @@ Tolerances: frames are 2x2 binned (62"/px), so a fix is good to ~1" (30 m);
 the GNSS truth is the trajectory itself (mm).
 """
 
+import json
+
 import numpy as np
 import pytest
 
@@ -71,6 +73,12 @@ def test_cli_simulate_and_log_info(tmp_path, capsys):
     assert "/imu" in capsys.readouterr().out
     assert main(["simulate", "-o", str(out), "--cloud-gap", "5"]) == 2
     assert "--cloud-gap" in capsys.readouterr().err
+    gusty = tmp_path / "gusty.mcap"
+    assert main(["simulate", "-o", str(gusty), "--duration-s", "3", "--frame-rate-hz", "0",
+                 "--turbulence-m-s2", "0.05"]) == 0
+    assert json.loads(read_flight_log(gusty).metadata["starfusion"]["simulation"])["turbulence_m_s2"] == 0.05
+    assert main(["simulate", "-o", str(gusty), "--turbulence-m-s2", "-1"]) == 2
+    assert "turbulence_m_s2=-1.0: pass a finite number >= 0" in capsys.readouterr().err
 
 
 def test_bad_config():

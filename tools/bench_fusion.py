@@ -2,9 +2,10 @@
 
     .venv/bin/python tools/bench_fusion.py --ablation # all scenarios (~20 min, one core)
     .venv/bin/python tools/bench_fusion.py --quick    # 10-minute flights only (~2 min)
-    --only-short / --only-long / --only-rendered      # the 30-min flights / 2 h, 1 h and cloud gap / rendered frames
+    --only-short / --only-long / --only-rendered      # the 30-min flights (calm and turbulent) / 2 h, 1 h and cloud gap / rendered frames
+    --only-consistency                                # the NEES pooled over 5 flights per IMU grade (seeds 2111-2115)
 
-Flights are simulated with seeds not used while tuning (tuning: 101, 8, 31).
+Flights are simulated with seeds not used while tuning (tuning: 101, 104, 8, 31).
 Long flights use modelled plate solutions (starfusion.fusion.plate_model):
 rendering and solving full frames runs at ~2x real time here. The model's
 noise and refusals are checked against rendered, solved frames of a flight in
@@ -158,6 +159,7 @@ def scenario_30min(tmp, grade, seed, minutes, args):
     res = fuse(log, stamps, obs, FusionConfig(imu_grade=grade))
     wall = time.perf_counter() - t
     rows = report_fusion("stars+IMU+baro (tight)", log, res)
+    vehicle_accel_report(res)
     est_rt = minutes * 60.0 / max(res.timing_s["estimate_s"], 1e-9)
     print(f"  online estimator {res.timing_s['estimate_s']:.1f} s for {minutes * 60:.0f} s of flight = "
           f"{est_rt:.0f}x real time (aim >= 20x); batch smoothing {res.timing_s['smooth_s']:.1f} s; wall {wall:.0f} s")
@@ -172,6 +174,9 @@ def scenario_30min(tmp, grade, seed, minutes, args):
     report_fusion("known start (GNSS, then denied)", log, r)
     print(f"  known start: online {minutes * 60.0 / max(r.timing_s['estimate_s'], 1e-9):.0f}x real time; "
           f"batch smoothing {r.timing_s['smooth_s']:.1f} s")
+    # the fixes' noise as configured (smooth cruise) instead of estimated from their residuals
+    r = fuse(log, stamps, obs, FusionConfig(imu_grade=grade, estimate_vehicle_accel=False))
+    report_fusion("vehicle accel fixed (not estimated)", log, r)
     if grade == "consumer_mems" or args.ablation:
         # the in-run bias as a Gauss-Markov process about an estimated turn-on bias (bounded) instead of
         # a random walk (unbounded): docs/fusion.md
@@ -202,6 +207,63 @@ def scenario_30min(tmp, grade, seed, minutes, args):
         print(f"  gyro scale factor estimate x, y, z {np.round(np.diag(g.S) * 1e6)} +- {np.round(g.sigma[:3] * 1e6)} ppm "
               f"vs truth {np.round(true_sf)} ppm ({g.intervals} plate-to-plate intervals)")
     return rows, res, log
+
+
+def vehicle_accel_report(res) -> None:
+    """The unmodelled vehicle acceleration the fixes' residuals gave (variance.py), beside the configured start."""
+    start = FusionConfig().vehicle_accel_sigma_m_s2
+    parts = []
+    for name, va in (("online (last window)", res.vehicle_accel_online), ("smoothed", res.vehicle_accel_smoothed)):
+        parts.append(f"{name} {va.sigma:.4f} m/s^2 (fix chi^2 {va.mean_chi2:.2f}, {va.left_out} left out)"
+                     if va is not None else f"{name} -")
+    print(f"  vehicle acceleration from the fixes' residuals: {'; '.join(parts)}; configured start {start} m/s^2")
+
+
+def scenario_turbulence(tmp, seed, args, turbulence_m_s2=0.01):
+    """The same kind of flight in gusts: the fixes' noise is estimated from their residuals, not assumed."""
+    minutes = 10 if args.quick else 30
+    print(f"\n== {minutes}-minute fixed-wing flight in turbulence ({turbulence_m_s2} m/s^2 RMS gusts along, across "
+          f"and up), tactical IMU (seed {seed}) ==")
+    log = simulate(tmp, f"turb_{seed}", duration_s=minutes * 60.0, imu_grade="tactical", seed=seed,
+                   turbulence_m_s2=turbulence_m_s2)
+    rng = np.random.default_rng(seed)
+    stamps, obs = observations(log, rng)
+    res = fuse(log, stamps, obs, FusionConfig(imu_grade="tactical"))
+    report_fusion("stars+IMU+baro (tight)", log, res)
+    vehicle_accel_report(res)
+    r = fuse(log, stamps, obs, FusionConfig(imu_grade="tactical", estimate_vehicle_accel=False))
+    report_fusion("vehicle accel fixed (not estimated)", log, r)
+
+
+def scenario_consistency(tmp, seeds, args):
+    """Mean NEES over several flights: one flight's mean NEES is nearly one draw.
+
+    The smoothed error is dominated by one slow mode (the position/bias Schuler pair the turns
+    pin down), so a 30-minute flight's mean NEES has only a few degrees of freedom: for an
+    honest filter it still ranges over 0.2-4. The pooled mean over flights is the figure
+    the [1, 4] aim is checked against.
+    """
+    minutes = 10 if args.quick else 30
+    print(f"\n== consistency: mean horizontal NEES over {len(seeds)} {minutes}-minute flights per IMU grade "
+          f"(seeds {seeds[0]}-{seeds[-1]}; 2 is ideal) ==")
+    for grade in ("tactical", "consumer_mems"):
+        per = {"online": [], "smoothed": []}
+        errs = {"online": [], "smoothed": []}
+        for seed in seeds:
+            log = simulate(tmp, f"nees_{grade}_{seed}", duration_s=minutes * 60.0, imu_grade=grade, seed=seed)
+            rng = np.random.default_rng(seed)
+            stamps, obs = observations(log, rng)
+            res = fuse(log, stamps, obs, FusionConfig(imu_grade=grade))
+            for traj in (res.online, res.smoothed):
+                hz, _, nees = horizontal_errors(log, traj.t_ns, traj.position_ecef_m, traj.cov_position_ecef_m2)
+                per[traj.estimator].append(float(np.mean(nees)))
+                errs[traj.estimator].append(rms(hz))
+            (Path(tmp) / f"nees_{grade}_{seed}.mcap").unlink(missing_ok=True)
+        for name in ("smoothed", "online"):
+            v = np.array(per[name])
+            print(f"  {grade:13s} {name:9s} mean NEES pooled {np.mean(v):5.2f} (per flight "
+                  f"{', '.join(f'{x:.2f}' for x in v)}); horizontal RMS per flight "
+                  f"{', '.join(f'{x:.0f}' for x in errs[name])} m")
 
 
 def online_floor(log, t_fix_ns, fix_err_m, duration_s, turn_deg=30.0):
@@ -373,21 +435,29 @@ def main(argv=None) -> int:
     ap.add_argument("--only-rendered", action="store_true", help="only the rendered-frame section")
     ap.add_argument("--only-long", action="store_true", help="only the 2-hour and cloud-gap flights")
     ap.add_argument("--only-short", action="store_true", help="only the 30-minute flights")
+    ap.add_argument("--only-consistency", action="store_true", help="only the NEES over several flights")
+    ap.add_argument("--consistency-flights", type=int, default=5, help="flights per IMU grade for the pooled NEES")
     args = ap.parse_args(argv)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     with tempfile.TemporaryDirectory(prefix="bench_fusion_") as d:
         tmp = Path(d)
         minutes = 10 if args.quick else 30
-        short = not (args.only_rendered or args.only_long)
-        if short and not args.only_consumer:
-            scenario_30min(tmp, "tactical", 2101, minutes, args)
-        if short:
+        only = {"short": args.only_short or args.only_consumer, "long": args.only_long,
+                "rendered": args.only_rendered, "consistency": args.only_consistency}
+        chosen = {name for name, on in only.items() if on} or set(only)
+        if "short" in chosen:
+            if not args.only_consumer:
+                scenario_30min(tmp, "tactical", 2101, minutes, args)
             scenario_30min(tmp, "consumer_mems", 2102, minutes, args)
-        if not args.quick and not args.only_rendered and not args.only_short:
+            if not args.only_consumer:
+                scenario_turbulence(tmp, 2107, args)
+        if "consistency" in chosen:
+            scenario_consistency(tmp, list(range(2111, 2111 + args.consistency_flights)), args)
+        if "long" in chosen and not args.quick:
             scenario_long(tmp, 2103, 2.0, args)
             scenario_long(tmp, 2106, 1.0, args)
             scenario_cloud(tmp, 2104, args)
-        if (not args.skip_render and not args.only_long and not args.only_short) or args.only_rendered:
+        if "rendered" in chosen and not args.skip_render:
             scenario_rendered(tmp, 2105, args)
     return 0
 

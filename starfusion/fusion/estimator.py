@@ -13,10 +13,11 @@ B - C per keyframe make the in-run bias a Gauss-Markov process (docs/fusion.md).
 What each frame adds:
 - ``fix`` factor (position): the zenith among the stars, with the vertical
   from the accelerometer over the exposure, corrected by the estimate's bias,
-  Coriolis and the turn's centripetal acceleration (gyro rate x velocity).
+  Coriolis and the turn's centripetal acceleration (body rate x velocity).
   Its covariance includes the vehicle acceleration the correction does not
-  model (``vehicle_accel_sigma_m_s2``): that sigma, not the stars, sets how
-  much one fix says. Huber loss and a gate against wild fixes.
+  model, estimated from the fixes' own residuals (``variance.py``; the
+  configured ``vehicle_accel_sigma_m_s2`` is the start): that, not the stars,
+  sets how much one fix says. Huber loss and a gate against wild fixes.
 - ``attitude`` factor (coupling "tight"): the plate's Earth-fixed camera
   attitude through an estimated camera-mount misalignment ``M``.
 
@@ -49,6 +50,7 @@ from starfusion.errors import InputError
 from starfusion.fusion import factors
 from starfusion.fusion.frozen import FrozenFactors
 from starfusion.fusion.gyro_calibration import GyroScaleCalibrator, GyroScaleEstimate
+from starfusion.fusion.variance import VarianceComponent, estimate_variance_component
 from starfusion.fusion.preintegration import (  # noqa: F401 (re-exported)
     NS,
     ImuNoise,
@@ -75,6 +77,10 @@ AUTO_GYRO_CALIBRATION_PPM = 1000.0  # "auto" calibrates gyros with a scale facto
 BIAS_MEAN_WALK = 0.3
 STAR_FLOW_FLOOR_ARCSEC = (1.5, 1.5, 8.0)  # camera x, y, boresight
 STAR_FLOW_SMEAR_FRACTION = 0.05  # of the rotation between frames, 1-sigma
+# online the vehicle acceleration is re-estimated every VA_EVERY fixes from the offsets of the
+# last VA_WINDOW from their predictions (a flight leaves smooth air: it follows within minutes)
+VA_EVERY = 30
+VA_WINDOW = 600
 
 
 @dataclass(frozen=True)
@@ -88,6 +94,14 @@ class _FixMeasurement:
     b0: np.ndarray
     M0: np.ndarray
     sigma_h: float  # white part, per horizontal axis (m)
+    # sigma_h^2 = var_coef * sigma_a^2 + var_other: sigma_a the unmodelled vehicle acceleration
+    var_coef: float = 0.0  # (m per m/s^2)^2
+    var_other: float = 0.0  # m^2
+
+    def residual_m(self, p: np.ndarray, v: np.ndarray, b6: np.ndarray, M: np.ndarray) -> np.ndarray:
+        """East/north residual of the fix factor at a state (the factor's error, unwhitened)."""
+        return factors.fix_residual(self.E, p, self.p0, self.J, v, self.v0, b6, self.b0,
+                                    _mount_rotvec(self.M0.T @ M))
 
 
 class FusionWarning(UserWarning):
@@ -134,7 +148,11 @@ class FusionConfig:
     # ones (tactical: better on 30 min, worse on the 1-2 h flights; docs/fusion.md)
     gyro_calibration: str = "auto"
     transport_rate_baseline_s: float = 30.0
-    vehicle_accel_sigma_m_s2: float = 0.005  # smooth cruise; raise it for turbulence
+    # the vehicle acceleration the fix's correction (turn x velocity) does not model: turbulence,
+    # speed changes. With estimate_vehicle_accel the configured sigma is only the start: the
+    # fixes' own residuals estimate it (variance.py), online and again when smoothing
+    vehicle_accel_sigma_m_s2: float = 0.005
+    estimate_vehicle_accel: bool = True
     # "random_walk": IMU bias as a random walk (widened for scale-factor errors); "gauss_markov":
     # the datasheet's bias instability as a Gauss-Markov process about an estimated turn-on bias
     bias_model: str = "random_walk"
@@ -221,6 +239,9 @@ class FusionResult:
     flows_used: int = 0
     transport_factors: int = 0
     gyro_scale: GyroScaleEstimate | None = None
+    # the unmodelled vehicle acceleration estimated from the fixes' residuals (None: not estimated)
+    vehicle_accel_online: VarianceComponent | None = None
+    vehicle_accel_smoothed: VarianceComponent | None = None
 
 
 FrameSource = Callable[[int, np.ndarray | None], FrameObservation | None]
@@ -279,6 +300,13 @@ class StarInertialEstimator:
         self._frozen = FrozenFactors()
         self.online_rows: list[tuple] = []
         self.fixes_rejected = 0
+        # the unmodelled vehicle acceleration's variance: the configured one until the fixes'
+        # residuals estimate it (online every VA_EVERY fixes, again between smoothing passes)
+        self.vehicle_accel_var = config.vehicle_accel_sigma_m_s2**2
+        self.vehicle_accel_online: VarianceComponent | None = None
+        self.vehicle_accel_smoothed: VarianceComponent | None = None
+        self._va_samples: list[tuple[float, float, float]] = []  # (offset^2, coef, other) online
+        self._smoothed_fixes: list[int] = []  # keyframes whose fix is in the smoother's graph
         self.attitudes_rejected = 0
         self.current: dict | None = None
         self.frame_index: list[int | None] = []
@@ -460,11 +488,13 @@ class StarInertialEstimator:
             sw = self._gyro_rate_sigma(obs)
         else:
             sw = math.sqrt(max(float(np.max(np.linalg.eigvalsh(w_cov))), 0.0))
-        sa = math.sqrt(self.cfg.vehicle_accel_sigma_m_s2**2 + (0.05 * turn) ** 2 + (sw * speed) ** 2)
+        sa2 = (0.05 * turn) ** 2 + (sw * speed) ** 2  # the modelled part; the vehicle's own below
         sn = self.noise.accel_noise_m_s2_rt_hz / math.sqrt(max(obs.exposure_s, 0.05))
         plate = math.sqrt(max(np.trace(obs.attitude_cov_cam_rad2[:2, :2]) / 2.0, 0.0))
-        sig_h = re * math.sqrt((sa / g_mag) ** 2 + (sn / g_mag) ** 2 + plate**2)
-        return _FixMeasurement(p0, E, J, np.asarray(v, dtype=np.float64), b6, np.asarray(M_hat), sig_h)
+        coef = (re / g_mag) ** 2
+        other = coef * (sa2 + sn**2) + (re * plate) ** 2
+        sig_h = math.sqrt(coef * self.vehicle_accel_var + other)
+        return _FixMeasurement(p0, E, J, np.asarray(v, dtype=np.float64), b6, np.asarray(M_hat), sig_h, coef, other)
 
     def _fix_factor(self, k: int, obs: FrameObservation, R: np.ndarray, p: np.ndarray, v: np.ndarray, bias, M_hat: np.ndarray,
                     gate: bool, gate_smoothed: bool = False):
@@ -481,6 +511,8 @@ class StarInertialEstimator:
             offset_m = float(np.linalg.norm(fm.E.T @ (fm.p0 - p)))
             if gate:
                 self._gate_sigma_h[k] = self._pos_sigma_h(k)
+                if self.cfg.estimate_vehicle_accel:
+                    self._vehicle_accel_innovation(offset_m, fm, self._gate_sigma_h[k])
             if offset_m > self.cfg.fix_gate_sigma * math.hypot(fm.sigma_h, self._gate_sigma_h.get(k, 0.0)):
                 if gate:
                     self.fixes_rejected += 1
@@ -491,6 +523,22 @@ class StarInertialEstimator:
         noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber_k),
                                                gtsam.noiseModel.Isotropic.Sigma(2, fm.sigma_h))
         return factors.linearised_fix(X(k), V(k), B(k), M(k), fm.p0, fm.E, fm.J, fm.v0, fm.b0, fm.M0, noise)
+
+    def _vehicle_accel_innovation(self, offset_m: float, fm: _FixMeasurement, pred_sigma_h_m: float) -> None:
+        """Online: the fix's offset from the prediction (refused fixes too); every VA_EVERY, a new sigma.
+
+        The offset's variance is the fix's plus the prediction's (pred_sigma_h_m: both axes
+        together), so nothing the later fixes do to the estimate enters it. Refused fixes count:
+        in gusts after calm air the gate refuses the fixes that would widen it. The configured
+        sigma as a floor online was measured worse for smoothing on the three tuning flights
+        (61 / 30 / 94 m against 82 / 59 / 114 m) and is not applied (docs/fusion.md).
+        """
+        self._va_samples.append((offset_m**2, fm.var_coef, fm.var_other + pred_sigma_h_m**2 / 2.0))
+        if len(self._va_samples) % VA_EVERY == 0:
+            va = estimate_variance_component(*np.array(self._va_samples[-VA_WINDOW:]).T)
+            if va is not None:
+                self.vehicle_accel_var = va.variance
+                self.vehicle_accel_online = va
 
     def _transport_factor(self, k: int):
         """Transport rate: the change of the zenith since the frame ``transport_rate_baseline_s`` earlier.
@@ -907,7 +955,14 @@ class StarInertialEstimator:
         # observable bias/position mode); the fix factors are rebuilt at each
         # pass's estimate; covariances from the final QR elimination (below).
         bayes_tree = None
-        for _ in range(max(1, self.cfg.smoothing_passes)):
+        passes = max(1, self.cfg.smoothing_passes)
+        for i_pass in range(passes):
+            if i_pass > 0 and self.cfg.estimate_vehicle_accel and self.cfg.use_fixes:
+                # the fixes' noise from their residuals against the last pass's whole-flight estimate
+                va = self._vehicle_accel_from_residuals(values)
+                if va is not None:
+                    self.vehicle_accel_var = va.variance
+                    self.vehicle_accel_smoothed = va
             graph = self._graph_with_fixes(values) if (self._fix_meas or self.gyro_cal is not None) else self.graph
             ordering = graph.orderingCOLAMD()
             err = graph.error(values)
@@ -947,9 +1002,21 @@ class StarInertialEstimator:
         return (_rows_to_trajectory("smoothed", rows), _mount_rotvec(values.atRot3(M(n - 1)).matrix()),
                 float(values.atVector(Z(n - 1))[0]))
 
+    def _vehicle_accel_from_residuals(self, values) -> VarianceComponent | None:
+        """The vehicle-acceleration variance from the fixes in the graph, against ``values``."""
+        rows = []
+        for k in self._smoothed_fixes:
+            fm = self._fix_meas[k]
+            bias = values.atConstantBias(B(k))
+            r = fm.residual_m(np.asarray(values.atPose3(X(k)).translation()), np.asarray(values.atVector(V(k))),
+                              np.r_[bias.accelerometer(), bias.gyroscope()], values.atRot3(M(k)).matrix())
+            rows.append((float(r @ r), fm.var_coef, fm.var_other))
+        return estimate_variance_component(*np.array(rows).T) if rows else None
+
     def _graph_with_fixes(self, values) -> gtsam.NonlinearFactorGraph:
         """The graph with every fix (and transport-rate) factor rebuilt at the current estimate."""
         out = gtsam.NonlinearFactorGraph()
+        self._smoothed_fixes = []
         rebuilt = set(self.fix_factor_index.values()) | set(self.transport_factor_index.values())
         imu_factors = self._reintegrated_imu_factors(values) if self.gyro_cal is not None else {}
         for i in range(self.graph.size()):
@@ -963,6 +1030,7 @@ class StarInertialEstimator:
                                  values.atRot3(M(k)).matrix(), gate=False, gate_smoothed=not online)
             if f is not None and self.cfg.use_fixes:
                 out.add(f)
+                self._smoothed_fixes.append(k)
         for k in self.transport_factor_index:
             f = self._transport_factor(k)
             if f is not None:
@@ -1135,4 +1203,5 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
         timing["smooth_s"] = time.perf_counter() - t2
     return FusionResult(online, smoothed, mount, baro_off, tuple(est.warnings), timing, used, est.fixes_rejected,
                         est.attitudes_rejected, est.flows_used, len(est.transport_factor_index),
-                        est.gyro_cal.solve() if est.gyro_cal is not None else None)
+                        est.gyro_cal.solve() if est.gyro_cal is not None else None,
+                        est.vehicle_accel_online, est.vehicle_accel_smoothed)

@@ -104,6 +104,12 @@ def baro_height(pose_key: int, offset_key: int, height_m: float, sigma_m: float)
     return gtsam.CustomFactor(noise, [pose_key, offset_key], error)
 
 
+def fix_residual(E_h: np.ndarray, p: np.ndarray, p_fix0: np.ndarray, J: np.ndarray, v: np.ndarray, v0: np.ndarray,
+                 b: np.ndarray, b0: np.ndarray, dm: np.ndarray) -> np.ndarray:
+    """East/north of p - p_fix(v, b, M) for a fix linearised about (v0, b0, M0); dm = Log(M0^T M)."""
+    return E_h.T @ (p - p_fix0) - J[:, 0:3] @ (v - v0) - J[:, 3:9] @ (b - b0) - J[:, 9:12] @ dm
+
+
 def linearised_fix(pose_key: int, vel_key: int, bias_key: int, mount_key: int, p_fix0: np.ndarray, E_h: np.ndarray,
                    J: np.ndarray, v0: np.ndarray, b0: np.ndarray, M0: np.ndarray, noise) -> gtsam.CustomFactor:
     """Residual E_h^T (p - p_fix(v, b, M)) with the fix linearised about (v0, b0, M0).
@@ -124,7 +130,7 @@ def linearised_fix(pose_key: int, vel_key: int, bias_key: int, mount_key: int, p
         bias = values.atConstantBias(keys[2])
         b = np.r_[bias.accelerometer(), bias.gyroscope()]
         dm = np.asarray(gtsam.Rot3.Logmap(gtsam.Rot3(M0_T @ values.atRot3(keys[3]).matrix())))
-        r = E_h.T @ (p - p_fix0) - Jv @ (v - v0) - Jb @ (b - b0) - Jm @ dm
+        r = fix_residual(E_h, p, p_fix0, J, v, v0, b, b0, dm)
         if H is not None:
             H[0] = np.hstack((np.zeros((2, 3)), E_h.T @ pose.rotation().matrix()))
             H[1] = -Jv

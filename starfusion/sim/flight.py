@@ -265,6 +265,27 @@ _PLANNERS = {"small_drone": _plan_small_drone, "fixed_wing": _plan_fixed_wing, "
 _KNOT_S = {"small_drone": 0.1, "fixed_wing": 0.1, "ship": 0.2, "stationary": 1.0}
 
 
+# gusts: sinusoids with periods log-uniform over this band (s), so the spline knots resolve them
+GUST_PERIODS_S = (2.0, 30.0)
+GUST_COMPONENTS = 8
+
+
+def _gusts(rng: np.random.Generator, rms_m_s2: float) -> list[tuple[float, float, float]]:
+    """(acceleration amplitude m/s^2, angular frequency rad/s, phase) of one axis's gusts, RMS rms_m_s2."""
+    periods = np.exp(rng.uniform(*np.log(GUST_PERIODS_S), GUST_COMPONENTS))
+    amp = rms_m_s2 * math.sqrt(2.0 / GUST_COMPONENTS)
+    return [(amp, 2.0 * math.pi / float(p), float(rng.uniform(0.0, 2.0 * math.pi))) for p in periods]
+
+
+def _integrated(t: np.ndarray, gusts, order: int) -> np.ndarray:
+    """The gusts' acceleration integrated ``order`` times (1: a speed, 2: a displacement), zero-mean."""
+    out = np.zeros_like(t)
+    for amp, w, phase in gusts:
+        # d/dt of -cos/w is sin; d2/dt2 of -sin/w^2 is sin
+        out += (-amp / w * np.cos(w * t + phase)) if order == 1 else (-amp / w**2 * np.sin(w * t + phase))
+    return out
+
+
 def _sway(t: np.ndarray, components) -> np.ndarray:
     out = np.zeros_like(t)
     for amp, period, phase in components:
@@ -492,6 +513,7 @@ def _build(
     t0_utc_ns: int,
     seed,
     euler_override=None,
+    turbulence_m_s2: float = 0.0,
 ) -> Trajectory:
     dt = _KNOT_S[profile]
     n = int(math.ceil(duration_s / dt)) + 6  # a few knots past the end keep the spline ends away
@@ -502,6 +524,15 @@ def _build(
     height = height0_m + plan.height0_m + _channel(t, segs, "vertical_rate_m_s")
     if plan.attitude == "ship":
         height = height + _sway(t, plan.params["sway"]["heave_m"]) - _sway(np.zeros(1), plan.params["sway"]["heave_m"])[0]
+    if turbulence_m_s2 > 0:
+        # gusts along the track, across it and vertically, each of RMS turbulence_m_s2 (a stream
+        # of its own: the flight's plan and every other random draw stay those of the calm flight)
+        g_rng = np.random.default_rng([int(seed), PROFILES.index(profile) if profile in PROFILES else 9, 101])
+        along, across, up = (_gusts(g_rng, turbulence_m_s2) for _ in range(3))
+        speed = speed + _integrated(t, along, 1) - _integrated(np.zeros(1), along, 1)[0]
+        # a lateral acceleration a turns the course at a / v
+        heading = heading + _integrated(t, across, 1) / np.maximum(speed, 1.0)
+        height = height + _integrated(t, up, 2) - _integrated(np.zeros(1), up, 2)[0]
     if np.any(speed < -1e-9):
         raise InputError(f"profile {profile!r} planned a negative speed (internal error); try another seed")
     lat, lon = _integrate_geodetic(t, speed, heading, height, math.radians(lat0_deg), math.radians(lon0_deg))
@@ -578,6 +609,7 @@ def make_trajectory(
     *,
     t0_utc_ns: int,
     start_height_m: float = 0.0,
+    turbulence_m_s2: float = 0.0,
 ) -> Trajectory:
     """A seeded flight of ``duration_s`` seconds for one of ``PROFILES``.
 
@@ -594,6 +626,8 @@ def make_trajectory(
     start_height_m: ellipsoidal height of the ground or sea at the start;
     start_heading_deg: from north through east. t0_utc_ns: flight start
     (integer ns of POSIX UTC). Same arguments, same flight.
+    turbulence_m_s2: RMS gust acceleration along the track, across it and vertically, each
+    (periods 2-30 s; 0 = calm air). The calm flight's plan is kept: only the gusts are added.
     """
     if profile not in _PLANNERS:
         raise InputError(f"profile {profile!r} is unknown: pass one of {', '.join(PROFILES)}")
@@ -605,8 +639,9 @@ def make_trajectory(
     h0 = _check_number("start_height_m", start_height_m, -500.0, 9000.0, " (metres above the WGS84 ellipsoid)")
     seed = _check_seed(seed)
     t0 = _check_t0(t0_utc_ns)
+    turb = _check_number("turbulence_m_s2", turbulence_m_s2, 0.0, 5.0, " (RMS gust acceleration, m/s^2; 0 = calm)")
     plan = _PLANNERS[profile](np.random.default_rng([seed, PROFILES.index(profile)]), duration)
-    return _build(profile, plan, duration, lat, lon, h0, heading, t0, seed)
+    return _build(profile, plan, duration, lat, lon, h0, heading, t0, seed, turbulence_m_s2=turb)
 
 
 def make_stationary(

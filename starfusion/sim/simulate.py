@@ -63,6 +63,7 @@ class SimulationConfig:
     clock_offset_s: float = 0.0
     frame_jitter_s: float = 0.001
     cloud_gaps: tuple[tuple[float, float], ...] = ()
+    turbulence_m_s2: float = 0.0  # RMS gust acceleration per axis (flight.make_trajectory); 0 = calm air
     deflection_xi_arcsec: float = 0.0
     deflection_eta_arcsec: float = 0.0
     binning: int = 1
@@ -86,7 +87,7 @@ class SimulationConfig:
             raise InputError(f"exposure {self.exposure_s} s does not fit a {self.frame_rate_hz} Hz frame rate")
         if not (math.isfinite(self.baro_rate_hz) and 0 <= self.baro_rate_hz <= 1000):
             raise InputError(f"baro_rate_hz={self.baro_rate_hz}: pass 0 (no barometer) to 1000 Hz")
-        for name in ("baro_noise_pa", "baro_offset_sigma_m", "baro_drift_m_per_h"):
+        for name in ("baro_noise_pa", "baro_offset_sigma_m", "baro_drift_m_per_h", "turbulence_m_s2"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise InputError(f"{name}={v}: pass a finite number >= 0")
@@ -245,7 +246,8 @@ def simulate_flight(config: SimulationConfig, path: str | os.PathLike, *, progre
     (ss_baro,) = root.spawn(1)
     gravity = earth.GravityModel(cfg.deflection_xi_arcsec, cfg.deflection_eta_arcsec)
     traj = make_trajectory(cfg.profile, cfg.duration_s, cfg.start_latitude_deg, cfg.start_longitude_deg,
-                           cfg.start_heading_deg, cfg.seed, t0_utc_ns=cfg.start_utc_ns, start_height_m=cfg.start_height_m)
+                           cfg.start_heading_deg, cfg.seed, t0_utc_ns=cfg.start_utc_ns, start_height_m=cfg.start_height_m,
+                           turbulence_m_s2=cfg.turbulence_m_s2)
     imu = synthesize_imu(traj, cfg.imu_rate_hz, cfg.imu_grade, np.random.default_rng(ss_imu), gravity=gravity)
     mount = camera_mount(np.random.default_rng(ss_mount), cfg.camera_misalignment_deg)
     camera, sensor = camera_for(cfg.binning)
