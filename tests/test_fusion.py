@@ -84,6 +84,9 @@ def test_vehicle_acceleration_is_estimated_from_the_fixes_residuals(flight, clea
     for va in (known.vehicle_accel_online, res.vehicle_accel_smoothed, known.vehicle_accel_smoothed):
         assert va is not None and 0.3 * 0.03 < va.sigma < 1.5 * 0.03
         assert va.mean_chi2 == pytest.approx(2.0, abs=1e-3) and va.used >= 50
+    # the fixes rebuilt with their new sigma move the Huber weights within a Gauss-Newton step:
+    # the full step raised the cost 300x here, a halved one does not (estimator.smooth)
+    assert not [w for w in res.warnings if "Gauss-Newton" in w]
     calm = clean.vehicle_accel_smoothed
     assert calm is not None and calm.sigma < 0.1 * res.vehicle_accel_smoothed.sigma
     fixed = _run(*gusty, cfg=FusionConfig(estimate_vehicle_accel=False))

@@ -971,10 +971,19 @@ class StarInertialEstimator:
                 delta = bayes_tree.optimize()
                 trial = values.retract(delta)
                 err_trial = graph.error(trial)
-                if not np.isfinite(err_trial) or err_trial > err:  # an undamped step that does not help: keep
-                    if not err_trial <= err * (1.0 + 1e-4):  # not merely converged (equal to rounding)
-                        self._warn(f"smoothing: a Gauss-Newton step raised the cost ({err:.4g} -> {err_trial:.4g}); "
-                                   "kept the previous estimate")
+                # a full step can overshoot where the Huber weights change within it (fixes whose
+                # sigma the residuals just shrank): halve it, up to 1/8, before giving up
+                full = delta
+                for step in (0.5, 0.25, 0.125):
+                    if np.isfinite(err_trial) and err_trial <= err:
+                        break
+                    delta = full.scale(step)
+                    trial = values.retract(delta)
+                    err_trial = graph.error(trial)
+                if not np.isfinite(err_trial) or err_trial > err:  # no step that helps: keep
+                    if not err_trial <= err * (1.0 + 1e-3):  # not merely converged (equal to rounding)
+                        self._warn(f"smoothing: a Gauss-Newton step raised the cost ({err:.4g} -> {err_trial:.4g}) "
+                                   "even at 1/8 of it; kept the previous estimate")
                     break
                 values, err = trial, err_trial
                 if max(np.max(np.abs(delta.at(X(k))[3:])) for k in range(0, n, max(1, n // 50))) < 0.5:
