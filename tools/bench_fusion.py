@@ -239,9 +239,9 @@ def scenario_consistency(tmp, seeds, args):
     """Mean NEES over several flights: one flight's mean NEES is nearly one draw.
 
     The smoothed error is dominated by one slow mode (the position/bias Schuler pair the turns
-    pin down), so a 30-minute flight's mean NEES has only a few degrees of freedom: for an
-    honest filter it still ranges over 0.2-4. The pooled mean over flights is the figure
-    the [1, 4] aim is checked against.
+    pin down), so a 30-minute flight's mean NEES has few degrees of freedom and scatters
+    widely from flight to flight (measured 0.41-1.43 tactical, 0.35-4.28 consumer, smoothed).
+    The pooled mean over flights is the figure the [1, 4] aim is checked against.
     """
     minutes = 10 if args.quick else 30
     print(f"\n== consistency: mean horizontal NEES over {len(seeds)} {minutes}-minute flights per IMU grade "

@@ -531,7 +531,7 @@ def _build(
         along, across, up = (_gusts(g_rng, turbulence_m_s2) for _ in range(3))
         speed = speed + _integrated(t, along, 1) - _integrated(np.zeros(1), along, 1)[0]
         # a lateral acceleration a turns the course at a / v
-        heading = heading + _integrated(t, across, 1) / np.maximum(speed, 1.0)
+        heading = heading + (_integrated(t, across, 1) - _integrated(np.zeros(1), across, 1)[0]) / np.maximum(speed, 1.0)
         height = height + _integrated(t, up, 2) - _integrated(np.zeros(1), up, 2)[0]
     if np.any(speed < -1e-9):
         raise InputError(f"profile {profile!r} planned a negative speed (internal error); try another seed")
