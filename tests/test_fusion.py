@@ -91,6 +91,14 @@ def test_vehicle_acceleration_is_estimated_from_the_fixes_residuals(flight, clea
     assert calm is not None and calm.sigma < 0.1 * res.vehicle_accel_smoothed.sigma
     fixed = _run(*gusty, cfg=FusionConfig(estimate_vehicle_accel=False))
     assert fixed.vehicle_accel_online is None and fixed.vehicle_accel_smoothed is None
+    # the estimate goes out with the trajectory and into the CLI's summary
+    from starfusion.fusion.flightlog_fusion import fusion_summary, write_fusion_output
+
+    write_fusion_output(tmp_path / "out.mcap", res, source="gusty")
+    meta = read_flight_log(tmp_path / "out.mcap").metadata["starfusion_fusion.result"]
+    assert float(meta["vehicle_accel_sigma_m_s2.smoothed"]) == pytest.approx(res.vehicle_accel_smoothed.sigma, rel=1e-4)
+    assert "unmodelled vehicle acceleration from the fixes' residuals" in fusion_summary(res)
+    assert "unmodelled vehicle acceleration" not in fusion_summary(fixed)
 
 
 def test_fusion_beats_single_fixes_and_is_consistent(flight, clean):

@@ -243,6 +243,12 @@ class FusionResult:
     vehicle_accel_online: VarianceComponent | None = None
     vehicle_accel_smoothed: VarianceComponent | None = None
 
+    @property
+    def vehicle_accel(self) -> dict[str, VarianceComponent]:
+        """The vehicle-acceleration estimates made, by estimator ("online", "smoothed")."""
+        pairs = (("online", self.vehicle_accel_online), ("smoothed", self.vehicle_accel_smoothed))
+        return {name: va for name, va in pairs if va is not None}
+
 
 FrameSource = Callable[[int, np.ndarray | None], FrameObservation | None]
 

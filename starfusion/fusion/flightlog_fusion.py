@@ -151,9 +151,7 @@ class FusionOutput:
             "mount_misalignment_cam_arcsec": ",".join(f"{x:.2f}" for x in mis),
             "baro_offset_m": f"{result.baro_offset_m:.2f}",
             **_gyro_scale_metadata(result),
-            **{f"vehicle_accel_sigma_m_s2.{name}": f"{va.sigma:.6f}"
-               for name, va in (("online", result.vehicle_accel_online), ("smoothed", result.vehicle_accel_smoothed))
-               if va is not None},
+            **{f"vehicle_accel_sigma_m_s2.{name}": f"{va.sigma:.6f}" for name, va in result.vehicle_accel.items()},
             **{f"states.{k}": str(v) for k, v in self.written.items()}})
         self._done = True
         self._out.close()
@@ -204,11 +202,9 @@ def fusion_summary(result: FusionResult) -> str:
         g = result.gyro_scale
         parts.append("gyro scale factor estimate (x, y, z) " + ", ".join(
             f"{s * 1e6:+.0f} +- {e * 1e6:.0f} ppm" for s, e in zip(np.diag(g.S), g.sigma[:3])))
-    va = [(name, v) for name, v in (("online", result.vehicle_accel_online), ("smoothed", result.vehicle_accel_smoothed))
-          if v is not None]
-    if va:
+    if result.vehicle_accel:
         parts.append("unmodelled vehicle acceleration from the fixes' residuals " + ", ".join(
-            f"{name} {v.sigma:.4f} m/s^2" for name, v in va))
+            f"{name} {v.sigma:.4f} m/s^2" for name, v in result.vehicle_accel.items()))
     t = result.timing_s
     parts.append(f"solve {t.get('solve_s', 0):.1f} s, estimate {t.get('estimate_s', 0):.1f} s, smooth {t.get('smooth_s', 0):.1f} s")
     return "; ".join(parts)
