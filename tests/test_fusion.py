@@ -26,9 +26,9 @@ NS = 1_000_000_000
 DURATION_S = 240.0
 
 
-def _flight(path, seed: int, **kw):
+def _flight(path, seed: int, imu_grade: str = "tactical", **kw):
     """A fixed-wing flight of DURATION_S with modelled frames every second: (log, stamps, observations)."""
-    simulate_flight(SimulationConfig(profile="fixed_wing", duration_s=DURATION_S, frame_rate_hz=0, imu_grade="tactical",
+    simulate_flight(SimulationConfig(profile="fixed_wing", duration_s=DURATION_S, frame_rate_hz=0, imu_grade=imu_grade,
                                      truth_rate_hz=50, seed=seed, **kw), path, progress=None)
     log = read_flight_log(path)
     rng = np.random.default_rng(seed)
@@ -380,3 +380,92 @@ def test_plate_rate_is_within_its_covariance_and_sharper_than_the_gyro(flight, c
     assert 1.0 < np.mean(chi2) < 6.0  # chi-square, 3 DOF: 3
     assert np.percentile(chi2, 99) < 3 * 11.3  # no kink at a turn's start far outside it
     assert np.median(err_gyro) > 3 * np.median(err_plate)
+
+
+def test_fix_gate_sigma_carries_velocity_bias_and_mount_through_the_fix(flight):
+    """The gate's prediction sigma of a fix: position, and velocity, bias and mount through J.
+
+    In a turn a fix moves ~30 km per m/s of velocity error (R/g x rate), which the position's
+    sigma alone did not have (consumer MEMS: the gate refused the fixes that would correct the
+    velocity). Checked block by block against iSAM2's single-key marginals.
+    """
+    from gtsam.symbol_shorthand import B, M, V
+
+    from starfusion.fusion.estimator import StarInertialEstimator, _enu_basis, _FixMeasurement
+
+    log, t, obs = flight
+    est = StarInertialEstimator(FusionConfig(), log.imu, NOMINAL_BODY_R_CAM, baro=baro_heights(log))
+    first = next(i for i, o in enumerate(obs) if o is not None)
+    assert est.initialise(int(t[first]), obs[first])
+    for i in range(first + 1, first + 40):
+        est.step(int(t[i]), obs[i], i, None)
+    k = len(est.t) - 1
+    R = est.current["pose"].rotation().matrix()
+    E = _enu_basis(np.asarray(est.current["pose"].translation()))[:, :2]
+    rng = np.random.default_rng(3)
+
+    def sigma(E_h, J):
+        fm = _FixMeasurement(np.zeros(3), E_h, J, np.zeros(3), np.zeros(6), np.eye(3), 1.0)
+        return est._predicted_fix_sigma_h(fm, R)
+
+    # position alone: the horizontal position sigma the gate had before
+    assert sigma(E, np.zeros((2, 12))) == pytest.approx(est._last_sigma_h, rel=1e-6)
+    none = np.zeros((3, 2))
+    for cols, key, block in ((slice(0, 3), V(k), slice(0, 3)), (slice(3, 9), B(k), slice(0, 6)),
+                             (slice(9, 12), M(k), slice(0, 3))):
+        J = np.zeros((2, 12))
+        J[:, cols] = rng.normal(size=(2, cols.stop - cols.start)) * 3e4
+        cov = np.asarray(est.isam.marginalCovariance(key))[block, block]
+        A = J[:, cols]
+        assert sigma(none, J) == pytest.approx(math.sqrt(np.trace(A @ cov @ A.T)), rel=1e-6)
+
+
+def test_rate_velocity_variance_matches_monte_carlo():
+    """The fix correction's second-order part d_rate x d_velocity, per axis, against sampling."""
+    from starfusion.fusion.estimator import _rate_velocity_var
+
+    rng = np.random.default_rng(4)
+    A = rng.normal(size=(3, 3))
+    cov_v = A @ A.T * 400.0  # m^2/s^2
+    cov_bg = np.diag([3e-5, 1e-5, 6e-5])  # rad^2/s^2 (body)
+    R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    R *= np.sign(np.linalg.det(R))
+    state = np.zeros((18, 18))
+    state[6:9, 6:9], state[12:15, 12:15] = cov_v, cov_bg
+    n = 200_000
+    w = rng.multivariate_normal(np.zeros(3), R @ cov_bg @ R.T, n)
+    v = rng.multivariate_normal(np.zeros(3), cov_v, n)
+    mc = float(np.mean(np.sum(np.cross(w, v) ** 2, axis=1))) / 3.0
+    assert _rate_velocity_var(state, R, np.eye(3), None) == pytest.approx(mc, rel=0.02)
+    assert _rate_velocity_var(None, R, np.eye(3), None) == 0.0
+
+
+def test_consumer_velocity_from_an_unknown_start_is_not_overconfident(tmp_path):
+    """Consumer MEMS from an unknown start (velocity 0 +- 100 m/s, gyro bias 0.5 deg/s unknown).
+
+    The fix's turn correction is rate x velocity. Linearised at velocity 0 with the gyro's
+    biased rate, it once claimed the velocity to 1 m/s within 5 s while it was ~60 m/s off.
+    Over the first 40 s the horizontal velocity error must stay within 4 sigma of its marginal.
+    """
+    from gtsam.symbol_shorthand import V
+
+    from starfusion.fusion.estimator import StarInertialEstimator
+
+    log, t, obs = _flight(tmp_path / "consumer.mcap", 10, imu_grade="consumer_mems")
+    est = StarInertialEstimator(FusionConfig(imu_grade="consumer_mems"), log.imu, NOMINAL_BODY_R_CAM,
+                                baro=baro_heights(log))
+    first = next(i for i, o in enumerate(obs) if o is not None)
+    assert est.initialise(int(t[first]), obs[first])
+    tr = log.truth
+    ratios = []
+    for i in range(first + 1, first + 40):
+        est.step(int(t[i]), obs[i], i, None)
+        k = len(est.t) - 1
+        j = int(np.searchsorted(tr.t_ns, t[i]))
+        p = tr.position_ecef_m[j]
+        lat, lon, _ = earth.geodetic_from_ecef(p)
+        E = earth.ecef_R_enu(float(lat), float(lon))[:, :2]
+        dv = E.T @ (est.current["v"] - tr.velocity_ecef_m_s[j])
+        cov = E.T @ np.asarray(est.isam.marginalCovariance(V(k))) @ E
+        ratios.append(math.sqrt(float(dv @ np.linalg.solve(cov, dv)) / 2.0))
+    assert max(ratios) < 4.0, ratios

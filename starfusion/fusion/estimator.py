@@ -43,6 +43,7 @@ from typing import Callable, Sequence
 
 import gtsam
 import numpy as np
+import scipy.linalg
 from gtsam.symbol_shorthand import B, C, G, M, V, X, Z
 
 from starfusion import earth
@@ -396,7 +397,8 @@ class StarInertialEstimator:
         lat, lon = earth.latitude_longitude_of_direction(obs.ecef_R_cam @ up_cam)
         return earth.ecef_from_geodetic(lat, lon, h), g_mag, float(np.linalg.norm(w_eb))
 
-    def _plate_rate(self, k: int, gyro_cam: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+    def _plate_rate(self, k: int, gyro_cam: np.ndarray | None = None,
+                    gyro_bias_var: float = 0.0) -> tuple[np.ndarray, np.ndarray] | None:
         """The camera's rate relative to the Earth at keyframe k from the plates around it (camera axes).
 
         Centred (smoothing): the mean rate from k-1 to k+1. Online k+1 is not there yet: the
@@ -409,8 +411,11 @@ class StarInertialEstimator:
         sharper (tactical: ~6e-6 rad/s about the boresight against 6e-5), and times a 60 m/s
         velocity the gyro's noise alone is ~0.4 mrad (2.4 km) of vertical per fix.
         gyro_cam: the gyro's rate over the exposure (less the estimated bias, camera axes); an
-        extrapolation more than 3 sigma of the gyro's noise from it is not used (a turn that
-        starts within the last interval bends the rate after the plates saw it).
+        extrapolation more than 3 sigma of the gyro's noise and its bias's uncertainty
+        (gyro_bias_var, rad^2/s^2, the largest of the bias marginal) from it is not used (a turn
+        that starts within the last interval bends the rate after the plates saw it). Without the
+        bias's uncertainty a consumer gyro's 0.5 deg/s turn-on bias refused the plates' rate for
+        the first minutes, and the biased gyro rate went into the fix.
         """
         i0, i1, i2 = (k - 1, k, k + 1) if k + 1 in self.frames else (k - 2, k - 1, k)
         fr = [self.frames.get(i) for i in (i0, i1, i2)]
@@ -443,7 +448,7 @@ class StarInertialEstimator:
         sg = self._gyro_rate_sigma(self.frames[k])
         if np.max(np.linalg.eigvalsh(cov)) >= sg**2:
             return None
-        if i1 != k and (gyro_cam is None or np.linalg.norm(w - gyro_cam) > 3.0 * sg):
+        if i1 != k and (gyro_cam is None or np.linalg.norm(w - gyro_cam) > 3.0 * math.sqrt(sg**2 + gyro_bias_var)):
             return None
         return w, cov
 
@@ -452,7 +457,7 @@ class StarInertialEstimator:
         return self.noise.gyro_noise_rad_s_rt_hz / math.sqrt(max(obs.exposure_s, 0.05))
 
     def _fix_measurement(self, k: int, obs: FrameObservation, R: np.ndarray, p: np.ndarray, v: np.ndarray, bias,
-                         M_hat: np.ndarray) -> "_FixMeasurement | None":
+                         M_hat: np.ndarray, state_cov: np.ndarray | None = None) -> "_FixMeasurement | None":
         """Keyframe k's zenith fix linearised at the estimate (bias, velocity, mount): the measurement function.
 
         The vertical is the accelerometer's over the exposure minus the
@@ -462,6 +467,12 @@ class StarInertialEstimator:
         dependence (finite differences at the estimate). sigma_h: its white
         part per horizontal axis (vehicle acceleration the correction misses,
         accelerometer noise over the exposure, plate noise).
+
+        state_cov: online, the prediction's joint covariance (``_state_cov``). The correction's
+        rate x velocity is bilinear, and J holds it at the estimate: its second-order part (rate
+        error x velocity error) goes into sigma_h. From an unknown start (velocity 0 +- 100 m/s)
+        with a consumer gyro's 0.5 deg/s bias not yet known, J_v alone claimed the velocity to
+        1 m/s within 5 s while it was 59 m/s off (tuning seed 10).
         """
         m = self._exposure_imu(obs)
         if m is None:
@@ -473,7 +484,8 @@ class StarInertialEstimator:
         plate_rate = None
         if self.cfg.fix_rate == "plates":
             gyro_cam = (self.R_bc0 @ M_hat).T @ (w - b6[3:] - R.T @ earth.EARTH_RATE_ECEF_RAD_S)
-            plate_rate = self._plate_rate(k, gyro_cam)
+            bg_var = 0.0 if state_cov is None else float(np.max(np.linalg.eigvalsh(state_cov[12:15, 12:15])))
+            plate_rate = self._plate_rate(k, gyro_cam, bg_var)
         w_cam, w_cov = plate_rate if plate_rate is not None else (None, None)
         p0, g_mag, rate = self._fix_point(obs, f, w, R, v, b6, m0, float(h), w_cam)
         if g_mag < 1.0:
@@ -498,25 +510,25 @@ class StarInertialEstimator:
         sn = self.noise.accel_noise_m_s2_rt_hz / math.sqrt(max(obs.exposure_s, 0.05))
         plate = math.sqrt(max(np.trace(obs.attitude_cov_cam_rad2[:2, :2]) / 2.0, 0.0))
         coef = (re / g_mag) ** 2
-        other = coef * (sa2 + sn**2) + (re * plate) ** 2
+        other = coef * (sa2 + sn**2 + _rate_velocity_var(state_cov, R, self.R_bc0 @ M_hat, w_cov)) + (re * plate) ** 2
         sig_h = math.sqrt(coef * self.vehicle_accel_var + other)
         return _FixMeasurement(p0, E, J, np.asarray(v, dtype=np.float64), b6, np.asarray(M_hat), sig_h, coef, other)
 
     def _fix_factor(self, k: int, obs: FrameObservation, R: np.ndarray, p: np.ndarray, v: np.ndarray, bias, M_hat: np.ndarray,
-                    gate: bool, gate_smoothed: bool = False):
+                    gate: bool, gate_smoothed: bool = False, state_cov: np.ndarray | None = None):
         """Horizontal position factor from the frame's zenith, on (X, V, B, M); Huber loss, gated when online.
 
         gate_smoothed: a fix the online gate refused, retried with the same gate (the online
         position sigma at its keyframe) against the current smoothed estimate instead of the
         prediction it was refused by.
         """
-        fm = self._fix_measurement(k, obs, R, p, v, bias, M_hat)
+        fm = self._fix_measurement(k, obs, R, p, v, bias, M_hat, state_cov)
         if fm is None:
             return None
         if gate or gate_smoothed:
             offset_m = float(np.linalg.norm(fm.E.T @ (fm.p0 - p)))
             if gate:
-                self._gate_sigma_h[k] = self._pos_sigma_h(k)
+                self._gate_sigma_h[k] = self._predicted_fix_sigma_h(fm, R)
                 if self.cfg.estimate_vehicle_accel:
                     self._vehicle_accel_innovation(offset_m, fm, self._gate_sigma_h[k])
             if offset_m > self.cfg.fix_gate_sigma * math.hypot(fm.sigma_h, self._gate_sigma_h.get(k, 0.0)):
@@ -572,8 +584,30 @@ class StarInertialEstimator:
         return factors.linearised_zenith_change((X(best), V(best), B(best), M(best)), (X(k), V(k), B(k), M(k)), fi, fm,
                                                 fm.E, noise)
 
-    def _pos_sigma_h(self, k: int) -> float:
-        return self._last_sigma_h if hasattr(self, "_last_sigma_h") else self.cfg.initial_position_sigma_m
+    def _predicted_fix_sigma_h(self, fm: _FixMeasurement, R: np.ndarray) -> float:
+        """The prediction's sigma of the fix (both horizontal axes together): position, and velocity, bias
+        and mount through the fix's Jacobian, from their joint marginal at the last keyframe.
+
+        The position's sigma alone was the gate once: in a turn the fix moves ~30 km per m/s of
+        velocity error (R/g x rate), so after a turn without stars the gate refused the fixes
+        that would have corrected the velocity (consumer MEMS tuning seed 8: 303 refused).
+        """
+        cov = self._last_state_cov
+        if cov is None:
+            return self._last_sigma_h
+        H = np.hstack((np.zeros((2, 3)), fm.E.T @ R, -fm.J))  # pose (rot, trans), v, bias, mount
+        return math.sqrt(max(float(np.trace(H @ cov @ H.T)), 0.0))
+
+    def _state_cov(self, k: int) -> np.ndarray | None:
+        """Joint marginal covariance of keyframe k's pose, velocity, bias and mount (18 x 18), or None."""
+        src = self.smoother.getISAM2() if self.smoother is not None else self.isam
+        keys = [X(k), V(k), B(k), M(k)]
+        try:
+            jm = src.jointMarginalCovariance(keys)
+            cov = np.block([[np.asarray(jm.at(a, b)) for b in keys] for a in keys])
+        except RuntimeError:  # an indeterminate system: the gate falls back to the position's sigma
+            return None
+        return cov if np.all(np.isfinite(cov)) else None
 
     def _attitude_factor(self, k: int, obs: FrameObservation, R_pred: np.ndarray, M_hat: np.ndarray, omega_cam: float):
         floor = math.radians(self.cfg.attitude_floor_arcsec / 3600.0)
@@ -672,6 +706,10 @@ class StarInertialEstimator:
         self._attitude_known = False
         self._att_sigma_arcsec = 1800.0
         self._last_sigma_h = s
+        # the first fix's prediction: the priors (the joint marginals follow from the first update)
+        self._last_state_cov = scipy.linalg.block_diag(
+            cov6, sv**2 * np.eye(3), np.diag(np.r_[np.full(3, nb.accel_turn_on_sigma_m_s2), np.full(3, nb.gyro_turn_on_sigma_rad_s)]) ** 2,
+            math.radians(self.cfg.mount_sigma_deg) ** 2 * np.eye(3))
         self.t = [t_ns]
         self.frames[0] = obs
         self.frame_used = [True]
@@ -680,6 +718,7 @@ class StarInertialEstimator:
         self._calibrate_gyro(obs)
         self._add_baro(0, t_ns, graph)
         self._update(graph, values, stamps)
+        self._last_state_cov = self._state_cov(0)
         return True
 
     def _add_frame_factors(self, k: int, obs: FrameObservation, graph, values, gate: bool) -> bool:
@@ -706,7 +745,7 @@ class StarInertialEstimator:
         R, p, v, bias, Mh = (state["pose"].rotation().matrix(), np.asarray(state["pose"].translation()), state["v"],
                              state["bias"], state["M"])
         if self.cfg.use_fixes or self.cfg.use_transport_rate:
-            ff = self._fix_factor(k, obs, R, p, v, bias, Mh, gate)
+            ff = self._fix_factor(k, obs, R, p, v, bias, Mh, gate, state_cov=self._last_state_cov)
             if ff is not None and self.cfg.use_fixes:
                 self.fix_factor_index[k] = self.graph.size()
                 graph.add(ff)
@@ -853,6 +892,7 @@ class StarInertialEstimator:
         E = _enu_basis(np.asarray(pose.translation()))
         ce = E.T @ cov_p @ E
         self._last_sigma_h = math.sqrt(max(ce[0, 0] + ce[1, 1], 0.0))
+        self._last_state_cov = self._state_cov(k)
         z = self._baro_offset(k)
         c = self._bias_mean(k)
         self.current = dict(pose=pose, v=v, bias=bias, M=Mh, z=z, c=c)
@@ -1096,6 +1136,24 @@ class StarInertialEstimator:
             return gtsam.imuBias.ConstantBias()
         src = self.smoother if self.smoother is not None else self.isam
         return src.calculateEstimateConstantBias(C(k))
+
+
+def _rate_velocity_var(state_cov: np.ndarray | None, R: np.ndarray, body_R_cam: np.ndarray,
+                       plate_rate_cov_cam: np.ndarray | None) -> float:
+    """Per-axis variance (m^2/s^4) of d_rate x d_velocity, the fix correction's second-order part.
+
+    E|a x b|^2 = tr(A) tr(B) - tr(A B) for independent zero-mean a, b; a third of it per axis.
+    The rate's error is the plates' (camera axes) or, with the gyro's rate, its bias's (body).
+    """
+    if state_cov is None:
+        return 0.0
+    cov_v = state_cov[6:9, 6:9]  # ECEF
+    if plate_rate_cov_cam is not None:
+        Rc = R @ body_R_cam
+        cov_w = Rc @ plate_rate_cov_cam @ Rc.T
+    else:
+        cov_w = R @ state_cov[12:15, 12:15] @ R.T
+    return max(float(np.trace(cov_w) * np.trace(cov_v) - np.trace(cov_w @ cov_v)), 0.0) / 3.0
 
 
 def _mount_rotvec(M: np.ndarray) -> np.ndarray:
