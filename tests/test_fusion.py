@@ -163,7 +163,7 @@ def test_gauss_markov_bias_model(flight, clean):
         sig = np.sqrt(np.trace(traj.cov_position_ecef_m2, axis1=1, axis2=2))
         assert np.all(np.isfinite(err)) and np.mean(err < 3 * sig) > 0.9
     # held to its turn-on value, the accelerometer bias estimate moves less than the random walk's
-    # (measured 17 vs 33 ug over the 4 minutes)
+    # (measured 4.7 vs 6.9 ug over the 4 minutes, both walks widened alike)
     spread_gm = np.ptp(res.smoothed.accel_bias_m_s2, axis=0)
     spread_rw = np.ptp(clean.smoothed.accel_bias_m_s2, axis=0)
     assert np.max(spread_gm) < np.max(spread_rw), (spread_gm, spread_rw)

@@ -17,6 +17,12 @@ from gtsam.symbol_shorthand import B, G, V, X
 from starfusion import earth
 
 NS = 1_000_000_000
+# The random-walk bias's widening for scale factor and axis misalignment, as a share of their
+# error at 1 g per sqrt(minute). 0.02 (until 2026-12) left the smoothed covariance
+# conservative; 0.01 on the tuning flights (tactical 101-104, consumer 8-11): smoothed NEES
+# 0.49 -> 0.97 and 1.8 -> 2.1 (flight means), consumer RMS better on all four, tactical
+# 40 -> 43 m on average.
+SCALE_FACTOR_WALK_PER_SQRT_MIN = 0.01
 
 
 @dataclass(frozen=True)
@@ -63,11 +69,11 @@ class ImuNoise:
         gm = bias_model == "gauss_markov"
         if gm:
             # only what tilts the vertical per axis: misalignment on x/y, scale factor on z (along gravity)
-            axis = 0.02 * 9.81 * np.array([mis, mis, g.accel_scale_factor_ppm * 1e-6 + mis]) / math.sqrt(60.0)
+            axis = SCALE_FACTOR_WALK_PER_SQRT_MIN * 9.81 * np.array([mis, mis, g.accel_scale_factor_ppm * 1e-6 + mis]) / math.sqrt(60.0)
             q_iso = q_gm
         else:
             axis = np.zeros(3)
-            q_iso = q_gm + (0.02 * sf_acc) ** 2 / 60.0
+            q_iso = q_gm + (SCALE_FACTOR_WALK_PER_SQRT_MIN * sf_acc) ** 2 / 60.0
         return cls(
             accel_noise_m_s2_rt_hz=g.accel_noise_m_s2_rt_hz,
             gyro_noise_rad_s_rt_hz=max(g.gyro_noise_rad_s_rt_hz, 1e-7),
