@@ -519,8 +519,9 @@ class StarInertialEstimator:
         """Horizontal position factor from the frame's zenith, on (X, V, B, M); Huber loss, gated when online.
 
         gate_smoothed: a fix the online gate refused, retried with the same gate (the online
-        position sigma at its keyframe) against the current smoothed estimate instead of the
-        prediction it was refused by.
+        prediction's sigma of the fix at its keyframe, ``_predicted_fix_sigma_h``) against the
+        current smoothed estimate instead of the prediction it was refused by. state_cov: the
+        prediction's joint covariance, online (``_fix_measurement``).
         """
         fm = self._fix_measurement(k, obs, R, p, v, bias, M_hat, state_cov)
         if fm is None:
