@@ -82,6 +82,10 @@ STAR_FLOW_SMEAR_FRACTION = 0.05  # of the rotation between frames, 1-sigma
 # last VA_WINDOW from their predictions (a flight leaves smooth air: it follows within minutes)
 VA_EVERY = 30
 VA_WINDOW = 600
+# blocks of _state_cov's joint covariance: pose (rotation, translation; body), velocity (ECEF),
+# bias (accelerometer, gyro; body), mount
+STATE_COV_VELOCITY = slice(6, 9)
+STATE_COV_GYRO_BIAS = slice(12, 15)
 
 
 @dataclass(frozen=True)
@@ -484,7 +488,8 @@ class StarInertialEstimator:
         plate_rate = None
         if self.cfg.fix_rate == "plates":
             gyro_cam = (self.R_bc0 @ M_hat).T @ (w - b6[3:] - R.T @ earth.EARTH_RATE_ECEF_RAD_S)
-            bg_var = 0.0 if state_cov is None else float(np.max(np.linalg.eigvalsh(state_cov[12:15, 12:15])))
+            bg = STATE_COV_GYRO_BIAS
+            bg_var = 0.0 if state_cov is None else float(np.max(np.linalg.eigvalsh(state_cov[bg, bg])))
             plate_rate = self._plate_rate(k, gyro_cam, bg_var)
         w_cam, w_cov = plate_rate if plate_rate is not None else (None, None)
         p0, g_mag, rate = self._fix_point(obs, f, w, R, v, b6, m0, float(h), w_cam)
@@ -691,7 +696,8 @@ class StarInertialEstimator:
         graph.add(gtsam.PriorFactorPose3(X(0), pose, gtsam.noiseModel.Gaussian.Covariance(cov6)))
         graph.add(gtsam.PriorFactorVector(V(0), v0, gtsam.noiseModel.Isotropic.Sigma(3, sv)))
         nb = self.noise
-        turn_on = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, nb.accel_turn_on_sigma_m_s2), np.full(3, nb.gyro_turn_on_sigma_rad_s)])
+        turn_on_sigmas = np.r_[np.full(3, nb.accel_turn_on_sigma_m_s2), np.full(3, nb.gyro_turn_on_sigma_rad_s)]
+        turn_on = gtsam.noiseModel.Diagonal.Sigmas(turn_on_sigmas)
         stamps = {X(0): t_ns, V(0): t_ns, B(0): t_ns, M(0): t_ns, Z(0): t_ns}
         if self._gauss_markov:
             values.insert(C(0), zero_bias)
@@ -709,8 +715,7 @@ class StarInertialEstimator:
         self._last_sigma_h = s
         # the first fix's prediction: the priors (the joint marginals follow from the first update)
         self._last_state_cov = scipy.linalg.block_diag(
-            cov6, sv**2 * np.eye(3), np.diag(np.r_[np.full(3, nb.accel_turn_on_sigma_m_s2), np.full(3, nb.gyro_turn_on_sigma_rad_s)]) ** 2,
-            math.radians(self.cfg.mount_sigma_deg) ** 2 * np.eye(3))
+            cov6, sv**2 * np.eye(3), np.diag(turn_on_sigmas**2), math.radians(self.cfg.mount_sigma_deg) ** 2 * np.eye(3))
         self.t = [t_ns]
         self.frames[0] = obs
         self.frame_used = [True]
@@ -1148,12 +1153,13 @@ def _rate_velocity_var(state_cov: np.ndarray | None, R: np.ndarray, body_R_cam: 
     """
     if state_cov is None:
         return 0.0
-    cov_v = state_cov[6:9, 6:9]  # ECEF
+    v, bg = STATE_COV_VELOCITY, STATE_COV_GYRO_BIAS
+    cov_v = state_cov[v, v]  # ECEF
     if plate_rate_cov_cam is not None:
         Rc = R @ body_R_cam
         cov_w = Rc @ plate_rate_cov_cam @ Rc.T
     else:
-        cov_w = R @ state_cov[12:15, 12:15] @ R.T
+        cov_w = R @ state_cov[bg, bg] @ R.T
     return max(float(np.trace(cov_w) * np.trace(cov_v) - np.trace(cov_w @ cov_v)), 0.0) / 3.0
 
 

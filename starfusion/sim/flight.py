@@ -278,12 +278,16 @@ def _gusts(rng: np.random.Generator, rms_m_s2: float) -> list[tuple[float, float
 
 
 def _integrated(t: np.ndarray, gusts, order: int) -> np.ndarray:
-    """The gusts' acceleration integrated ``order`` times (1: a speed, 2: a displacement), zero-mean."""
-    out = np.zeros_like(t)
-    for amp, w, phase in gusts:
-        # d/dt of -cos/w is sin; d2/dt2 of -sin/w^2 is sin
-        out += (-amp / w * np.cos(w * t + phase)) if order == 1 else (-amp / w**2 * np.sin(w * t + phase))
-    return out
+    """The gusts' acceleration integrated ``order`` times (1: a speed, 2: a displacement), 0 at t = 0."""
+
+    def at(tt: np.ndarray) -> np.ndarray:
+        out = np.zeros_like(tt)
+        for amp, w, phase in gusts:
+            # d/dt of -cos/w is sin; d2/dt2 of -sin/w^2 is sin
+            out += (-amp / w * np.cos(w * tt + phase)) if order == 1 else (-amp / w**2 * np.sin(w * tt + phase))
+        return out
+
+    return at(t) - at(np.zeros(1))[0]  # the calm flight's start state is kept
 
 
 def _sway(t: np.ndarray, components) -> np.ndarray:
@@ -529,10 +533,10 @@ def _build(
         # of its own: the flight's plan and every other random draw stay those of the calm flight)
         g_rng = np.random.default_rng([int(seed), PROFILES.index(profile) if profile in PROFILES else 9, 101])
         along, across, up = (_gusts(g_rng, turbulence_m_s2) for _ in range(3))
-        speed = speed + _integrated(t, along, 1) - _integrated(np.zeros(1), along, 1)[0]
+        speed = speed + _integrated(t, along, 1)
         # a lateral acceleration a turns the course at a / v
-        heading = heading + (_integrated(t, across, 1) - _integrated(np.zeros(1), across, 1)[0]) / np.maximum(speed, 1.0)
-        height = height + _integrated(t, up, 2) - _integrated(np.zeros(1), up, 2)[0]
+        heading = heading + _integrated(t, across, 1) / np.maximum(speed, 1.0)
+        height = height + _integrated(t, up, 2)
     if np.any(speed < -1e-9):
         raise InputError(f"profile {profile!r} planned a negative speed (internal error); try another seed")
     lat, lon = _integrate_geodetic(t, speed, heading, height, math.radians(lat0_deg), math.radians(lon0_deg))
