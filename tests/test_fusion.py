@@ -469,3 +469,63 @@ def test_consumer_velocity_from_an_unknown_start_is_not_overconfident(tmp_path):
         cov = E.T @ np.asarray(est.isam.marginalCovariance(V(k))) @ E
         ratios.append(math.sqrt(float(dv @ np.linalg.solve(cov, dv)) / 2.0))
     assert max(ratios) < 4.0, ratios
+
+
+def test_smoothing_takes_a_speed_change_out_of_the_fix(tmp_path):
+    """A change of speed (thrust) is along-track acceleration the fix's turn correction misses.
+
+    Seed 50 speeds up at ~0.5 m/s^2 from ~167 s (the end of its climb): 50 mrad of vertical,
+    ~330 km of fix along the track. The fix takes the velocities' change of speed out and puts
+    its size into the along-track sigma. Online (the prediction's change less its median over
+    two minutes) it must find most of the speed-up within 10 % and hardly fire in cruise.
+    Smoothing (centred): at the true state the fix must come within a tenth of the
+    constant-speed fix's error (the rest: the axis misalignment and mount, ~1 mrad), and a
+    keyframe in cruise is untouched.
+    """
+    import gtsam
+    from gtsam.symbol_shorthand import V
+
+    from starfusion.fusion.estimator import StarInertialEstimator
+
+    log, t, obs = _flight(tmp_path / "speed.mcap", 50)
+    est = StarInertialEstimator(FusionConfig(), log.imu, NOMINAL_BODY_R_CAM, baro=baro_heights(log))
+    first = next(i for i, o in enumerate(obs) if o is not None)
+    assert est.initialise(int(t[first]), obs[first])
+    for i in range(first + 1, len(t)):
+        est.step(int(t[i]), obs[i], i, None)
+    tr = log.truth
+    j = np.clip(np.searchsorted(tr.t_ns, np.asarray(est.t)), 0, len(tr.t_ns) - 1)
+    values = est.isam.calculateEstimate()
+    for k in range(len(est.t)):
+        values.update(V(k), tr.velocity_ecef_m_s[j[k]])
+    speed = np.linalg.norm(tr.velocity_ecef_m_s[j], axis=1)
+    rate = np.gradient(speed, (np.asarray(est.t) - est.t[0]) / NS)
+    online = np.array([est._speed_rate_online.get(k, np.nan) for k in range(len(est.t))])
+    fast, cruise = rate > 0.45, np.isfinite(online) & (np.abs(rate) < 1e-3)
+    assert np.mean(np.abs(online[fast] / rate[fast] - 1.0) < 0.1) > 0.8, online[fast]
+    assert cruise.sum() > 100 and np.mean(online[cruise] != 0.0) < 0.02
+    k_fast = next(k for k in range(1, len(est.t) - 1) if rate[k] > 0.45 and k in est.frames)
+    k_cruise = next(k for k in range(1, len(est.t) - 1) if abs(rate[k]) < 1e-4 and k in est.frames)
+    mount = NOMINAL_BODY_R_CAM.T @ np.asarray(tr.metadata["body_R_cam"])
+    from starfusion.strapdown import matrix_from_quat_wxyz
+
+    def fix(k, model_speed):
+        est.cfg = dataclasses.replace(est.cfg, fix_speed_changes=model_speed)
+        jj = j[k]
+        bias = gtsam.imuBias.ConstantBias(tr.accel_bias_m_s2[jj], tr.gyro_bias_rad_s[jj])
+        fm = est._fix_measurement(k, est.frames[k], matrix_from_quat_wxyz(tr.ecef_quat_wxyz_body[jj]),
+                                  tr.position_ecef_m[jj], tr.velocity_ecef_m_s[jj], bias, mount, None, values)
+        return fm, float(np.linalg.norm(fm.E.T @ (fm.p0 - tr.position_ecef_m[jj])))
+
+    est._smooth_pass = 1
+    fm, err = fix(k_fast, True)
+    fm0, err0 = fix(k_fast, False)
+    assert err0 > 200e3 and err < 0.1 * err0, (err, err0)
+    s = (speed[k_fast + 1] - speed[k_fast - 1]) / ((est.t[k_fast + 1] - est.t[k_fast - 1]) / NS)
+    assert fm.var_along == pytest.approx(fm.var_coef * s**2, rel=1e-9) and fm0.var_along == 0.0
+    assert float(fm.along_en @ fm.cov_en_m2 @ fm.along_en) == pytest.approx(fm.sigma_h**2 + fm.var_along)
+    cruise, _ = fix(k_cruise, True)
+    assert cruise.var_along == 0.0
+    est._smooth_pass = 0  # the first pass starts from the online estimates: their speed changes
+    first_pass = fix(k_fast, True)[0]
+    assert first_pass.var_along == pytest.approx(first_pass.var_coef * est._speed_rate_online[k_fast] ** 2, rel=1e-9)

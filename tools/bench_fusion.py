@@ -190,6 +190,9 @@ def scenario_30min(tmp, grade, seed, minutes, args):
         # ablation of the fix's body rate from the plates either side (estimator._plate_rate)
         r = fuse(log, stamps, obs, FusionConfig(imu_grade=grade, fix_rate="gyro"))
         report_fusion("fix rate from the gyro", log, r)
+        # ablation of the smoother's speed changes in the fix (estimator._speed_change)
+        r = fuse(log, stamps, obs, FusionConfig(imu_grade=grade, fix_speed_changes=False))
+        report_fusion("constant speed in every fix", log, r)
     if args.ablation and grade == "tactical":
         tr = FusionConfig(imu_grade=grade, use_fixes=False, use_transport_rate=True)
         for label, cfg, gnss in [("loose (fix factors only)", FusionConfig(imu_grade=grade, coupling="loose"), False),

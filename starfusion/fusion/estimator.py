@@ -34,6 +34,7 @@ channel, which stars and IMU alone cannot.
 from __future__ import annotations
 
 import bisect
+import collections
 import dataclasses
 import math
 import time
@@ -84,8 +85,14 @@ VA_EVERY = 30
 VA_WINDOW = 600
 # blocks of _state_cov's joint covariance: pose (rotation, translation; body), velocity (ECEF),
 # bias (accelerometer, gyro; body), mount
+STATE_COV_POSITION = slice(3, 6)  # the pose's tangent: body axes
 STATE_COV_VELOCITY = slice(6, 9)
+STATE_COV_ACCEL_BIAS = slice(9, 12)
 STATE_COV_GYRO_BIAS = slice(12, 15)
+# online speed changes (``_speed_change_online``)
+SPEED_WINDOW_S = 120.0
+SPEED_MIN_SAMPLES = 30
+SPEED_MAX_DIRECTION_RAD = 0.05
 
 
 @dataclass(frozen=True)
@@ -102,6 +109,18 @@ class _FixMeasurement:
     # sigma_h^2 = var_coef * sigma_a^2 + var_other: sigma_a the unmodelled vehicle acceleration
     var_coef: float = 0.0  # (m per m/s^2)^2
     var_other: float = 0.0  # m^2
+    # along the track only: a change of speed the correction (turn x velocity) cannot see
+    # (``_speed_change``); along_en is the unit track direction (east, north)
+    along_en: np.ndarray | None = None
+    var_along: float = 0.0  # m^2
+
+    @property
+    def cov_en_m2(self) -> np.ndarray:
+        """The fix's (east, north) covariance: sigma_h per axis plus the along-track part."""
+        cov = self.sigma_h**2 * np.eye(2)
+        if self.along_en is not None and self.var_along > 0.0:
+            cov = cov + self.var_along * np.outer(self.along_en, self.along_en)
+        return cov
 
     def residual_m(self, p: np.ndarray, v: np.ndarray, b6: np.ndarray, M: np.ndarray) -> np.ndarray:
         """East/north residual of the fix factor at a state (the factor's error, unwhitened)."""
@@ -185,6 +204,15 @@ class FusionConfig:
     # around the fix where they are sharper than the gyro (centred when smoothing, extrapolated
     # from the two before online); "gyro": the gyro over the exposure. docs/fusion.md
     fix_rate: str = "plates"
+    # a change of speed (thrust) is an acceleration along the track the fix's correction (turn x
+    # velocity) does not model. Where the velocities change speed by more than the floor (online:
+    # the prediction's, beyond its own bias and tilt), the fix takes it out and its along-track
+    # sigma grows by it (``_speed_change``). False: every fix assumes a constant speed (ablation).
+    # The floor keeps gusts to the fixes' noise (estimated, above): at 0.01 m/s^2 they dropped
+    # the along-track information of many fixes (tuning seed 102 in 0.01 m/s^2 gusts: 181 m
+    # smoothed, 112 m at 0.05, 174 m off)
+    fix_speed_changes: bool = True
+    speed_change_floor_m_s2: float = 0.05
 
     @property
     def calibrates_gyro(self) -> bool:
@@ -204,7 +232,8 @@ class FusionConfig:
         if self.bias_model not in BIAS_MODELS:
             raise InputError(f"bias_model {self.bias_model!r}: pass one of {', '.join(BIAS_MODELS)}")
         for name in ("vehicle_accel_sigma_m_s2", "keyframe_interval_s", "gravity_sigma_m_s2", "baro_sigma_m",
-                     "initial_position_sigma_m", "initial_velocity_sigma_m_s", "huber_k", "transport_rate_baseline_s"):
+                     "initial_position_sigma_m", "initial_velocity_sigma_m_s", "huber_k", "transport_rate_baseline_s",
+                     "speed_change_floor_m_s2"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise InputError(f"FusionConfig.{name}={v!r}: pass a positive number")
@@ -308,6 +337,10 @@ class StarInertialEstimator:
         else:
             self.smoother = None
         self.isam = gtsam.ISAM2(_isam_params())
+        self._smooth_pass = -1  # the smoothing pass running (``_speed_change``)
+        self._prev_velocity: tuple[int, np.ndarray] | None = None
+        self._speed_rate_online: dict[int, float] = {}  # keyframe -> what its fix took out online
+        self._speed_rates: collections.deque[tuple[int, float]] = collections.deque()  # online (t_ns, m/s^2)
         self._frozen = FrozenFactors()
         self.online_rows: list[tuple] = []
         self.fixes_rejected = 0
@@ -384,17 +417,20 @@ class StarInertialEstimator:
 
     def _fix_point(self, obs: FrameObservation, f: np.ndarray, w: np.ndarray, R: np.ndarray, v: np.ndarray,
                    b6: np.ndarray, mount_rotvec: np.ndarray, h: float,
-                   w_ec_cam: np.ndarray | None = None) -> tuple[np.ndarray, float, float]:
+                   w_ec_cam: np.ndarray | None = None, speed_rate_m_s2: float = 0.0) -> tuple[np.ndarray, float, float]:
         """Zenith fix (ECEF point at height h) for a given bias, velocity and mount: the measurement function.
 
         The vehicle's acceleration is taken as the turn of its velocity, w_eb x v, with w_eb the
         body's rate relative to the Earth: from the gyro (w, less its bias and the Earth rate) or,
-        given w_ec_cam, from the plates on either side of the frame (camera axes).
+        given w_ec_cam, from the plates on either side of the frame (camera axes). speed_rate_m_s2:
+        a change of speed along the velocity (``_speed_change``).
         """
         W = earth.EARTH_RATE_ECEF_RAD_S
         R_bc = self.R_bc0 @ gtsam.Rot3.Expmap(mount_rotvec).matrix()
         w_eb = w - b6[3:] - R.T @ W if w_ec_cam is None else R_bc @ w_ec_cam
         a_ecef = np.cross(R @ w_eb, v) + 2.0 * np.cross(W, v)
+        if speed_rate_m_s2:
+            a_ecef = a_ecef + speed_rate_m_s2 * v / max(float(np.linalg.norm(v)), 1e-9)
         up = f - b6[:3] - R.T @ a_ecef
         g_mag = float(np.linalg.norm(up))
         up_cam = R_bc.T @ (up / g_mag)
@@ -461,7 +497,8 @@ class StarInertialEstimator:
         return self.noise.gyro_noise_rad_s_rt_hz / math.sqrt(max(obs.exposure_s, 0.05))
 
     def _fix_measurement(self, k: int, obs: FrameObservation, R: np.ndarray, p: np.ndarray, v: np.ndarray, bias,
-                         M_hat: np.ndarray, state_cov: np.ndarray | None = None) -> "_FixMeasurement | None":
+                         M_hat: np.ndarray, state_cov: np.ndarray | None = None,
+                         values: gtsam.Values | None = None) -> "_FixMeasurement | None":
         """Keyframe k's zenith fix linearised at the estimate (bias, velocity, mount): the measurement function.
 
         The vertical is the accelerometer's over the exposure minus the
@@ -492,7 +529,8 @@ class StarInertialEstimator:
             bg_var = 0.0 if state_cov is None else float(np.max(np.linalg.eigvalsh(state_cov[bg, bg])))
             plate_rate = self._plate_rate(k, gyro_cam, bg_var)
         w_cam, w_cov = plate_rate if plate_rate is not None else (None, None)
-        p0, g_mag, rate = self._fix_point(obs, f, w, R, v, b6, m0, float(h), w_cam)
+        speed_rate = self._speed_change(k, values, v, R, state_cov) if self.cfg.fix_speed_changes else 0.0
+        p0, g_mag, rate = self._fix_point(obs, f, w, R, v, b6, m0, float(h), w_cam, speed_rate)
         if g_mag < 1.0:
             return None
         E = _enu_basis(p0)[:, :2]  # east, north at the fix
@@ -502,7 +540,7 @@ class StarInertialEstimator:
                 continue  # the plates' rate has no gyro bias in it
             dv, db, dm = np.zeros(3), np.zeros(6), np.zeros(3)
             {"v": dv, "b": db, "m": dm}[which][(j if j < 3 else j - 3 if j < 9 else j - 9)] = step
-            pj = self._fix_point(obs, f, w, R, v + dv, b6 + db, m0 + dm, float(h), w_cam)[0]
+            pj = self._fix_point(obs, f, w, R, v + dv, b6 + db, m0 + dm, float(h), w_cam, speed_rate)[0]
             J[:, j] = E.T @ (pj - p0) / step
         re = 6_371_000.0
         speed = float(np.linalg.norm(v))
@@ -517,10 +555,81 @@ class StarInertialEstimator:
         coef = (re / g_mag) ** 2
         other = coef * (sa2 + sn**2 + _rate_velocity_var(state_cov, R, self.R_bc0 @ M_hat, w_cov)) + (re * plate) ** 2
         sig_h = math.sqrt(coef * self.vehicle_accel_var + other)
-        return _FixMeasurement(p0, E, J, np.asarray(v, dtype=np.float64), b6, np.asarray(M_hat), sig_h, coef, other)
+        along, var_along = None, 0.0
+        v_en = E.T @ np.asarray(v)  # the 3-D velocity in the fix's plane: along its great circle
+        if speed_rate and float(np.linalg.norm(v_en)) > 1.0:
+            # the speed rate is taken out of the fix (its up vector and Jacobians near the truth)
+            # and its whole size goes into the along-track sigma: the velocities' change of speed
+            # carries the tilt the fix measures along the track, so such a fix says little there
+            along = v_en / float(np.linalg.norm(v_en))
+            var_along = coef * speed_rate**2
+        return _FixMeasurement(p0, E, J, np.asarray(v, dtype=np.float64), b6, np.asarray(M_hat), sig_h, coef, other,
+                               along, var_along)
+
+    def _speed_change(self, k: int, values: gtsam.Values | None, v: np.ndarray, R: np.ndarray,
+                      state_cov: np.ndarray | None) -> float:
+        """Keyframe k's rate of change of speed (m/s^2) where the velocities show one, else 0.
+
+        The fix's correction (turn x velocity) assumes a constant speed. A fixed-wing's 0.5 m/s^2
+        speed change (thrust) breaks that by 300 km of fix along the track; in a turn the fix's
+        velocity Jacobian (~30 km per m/s) let it through as ~10 m/s of velocity error (consumer
+        MEMS tuning seed 10, the same with an error-free IMU). Smoothing (values): the centred
+        change of speed k-1 -> k+1 of the last pass's estimate; the first pass keeps the online
+        one (the online estimates' velocities jump where fixes moved them, and a fix accepted
+        online as a speed change must not come back as a constant-speed fix 300 km off). Online
+        (state_cov, the prediction's): ``_speed_change_online``.
+        """
+        if values is None:
+            if state_cov is None:
+                return 0.0
+            self._speed_rate_online[k] = self._speed_change_online(k, v, R, state_cov)
+            return self._speed_rate_online[k]
+        if self._smooth_pass < 1:
+            return self._speed_rate_online.get(k, 0.0)
+        if k < 1 or k + 1 >= len(self.t):
+            return 0.0
+        if not (values.exists(V(k - 1)) and values.exists(V(k + 1))):
+            return 0.0
+        s = (float(np.linalg.norm(values.atVector(V(k + 1)))) - float(np.linalg.norm(values.atVector(V(k - 1))))) \
+            / ((self.t[k + 1] - self.t[k - 1]) / NS)
+        return s if abs(s) > self.cfg.speed_change_floor_m_s2 else 0.0
+
+    def _speed_change_online(self, k: int, v: np.ndarray, R: np.ndarray, state_cov: np.ndarray) -> float:
+        """Online: the prediction's change of speed since keyframe k-1 less its median over the last
+        SPEED_WINDOW_S (m/s^2), where that is beyond 3 sigma of the prediction's bias and tilt along
+        the track and the floor; else 0.
+
+        The prediction's change of speed also carries its accelerometer bias and tilt (position)
+        error along the track, which the estimate can be sure of wrongly: taken as it is, it
+        fired all through tuning seed 10's cruise and the fixes lost the track (online NEES
+        37 -> 103). A change of thrust is a pulse against that slow part, so the median of the
+        window is taken off. Not before SPEED_MIN_SAMPLES keyframes, nor while the track's
+        direction is worse than SPEED_MAX_DIRECTION_RAD (the rate would go along the wrong line).
+        """
+        speed = float(np.linalg.norm(v))
+        if self._prev_velocity is None or speed < 1.0:
+            return 0.0
+        t_prev, v_prev = self._prev_velocity
+        s = (speed - float(np.linalg.norm(v_prev))) / ((self.t[k] - t_prev) / NS)
+        hist = self._speed_rates
+        hist.append((self.t[k], s))
+        while hist[0][0] < self.t[k] - int(SPEED_WINDOW_S * NS):
+            hist.popleft()
+        if len(hist) < SPEED_MIN_SAMPLES:
+            return 0.0
+        dir_sigma = math.sqrt(max(float(np.trace(state_cov[STATE_COV_VELOCITY, STATE_COV_VELOCITY])), 0.0) / 2.0) / speed
+        if dir_sigma > SPEED_MAX_DIRECTION_RAD:
+            return 0.0
+        u = R.T @ (np.asarray(v) / speed)  # the track, body axes (the pose's and bias's tangents)
+        tilt = earth.STANDARD_GRAVITY_M_S2 / 6_371_000.0
+        var = u @ state_cov[STATE_COV_ACCEL_BIAS, STATE_COV_ACCEL_BIAS] @ u \
+            + tilt**2 * (u @ state_cov[STATE_COV_POSITION, STATE_COV_POSITION] @ u)
+        d = s - float(np.median([x for _, x in hist]))
+        return d if abs(d) > 3.0 * math.sqrt(max(float(var), 0.0)) + self.cfg.speed_change_floor_m_s2 else 0.0
 
     def _fix_factor(self, k: int, obs: FrameObservation, R: np.ndarray, p: np.ndarray, v: np.ndarray, bias, M_hat: np.ndarray,
-                    gate: bool, gate_smoothed: bool = False, state_cov: np.ndarray | None = None):
+                    gate: bool, gate_smoothed: bool = False, state_cov: np.ndarray | None = None,
+                    values: gtsam.Values | None = None):
         """Horizontal position factor from the frame's zenith, on (X, V, B, M); Huber loss, gated when online.
 
         gate_smoothed: a fix the online gate refused, retried with the same gate (the online
@@ -528,7 +637,7 @@ class StarInertialEstimator:
         current smoothed estimate instead of the prediction it was refused by. state_cov: the
         prediction's joint covariance, online (``_fix_measurement``).
         """
-        fm = self._fix_measurement(k, obs, R, p, v, bias, M_hat, state_cov)
+        fm = self._fix_measurement(k, obs, R, p, v, bias, M_hat, state_cov, values)
         if fm is None:
             return None
         if gate or gate_smoothed:
@@ -537,15 +646,17 @@ class StarInertialEstimator:
                 self._gate_sigma_h[k] = self._predicted_fix_sigma_h(fm, R)
                 if self.cfg.estimate_vehicle_accel:
                     self._vehicle_accel_innovation(offset_m, fm, self._gate_sigma_h[k])
-            if offset_m > self.cfg.fix_gate_sigma * math.hypot(fm.sigma_h, self._gate_sigma_h.get(k, 0.0)):
+            if offset_m > self.cfg.fix_gate_sigma * math.hypot(fm.sigma_h, math.sqrt(fm.var_along),
+                                                               self._gate_sigma_h.get(k, 0.0)):
                 if gate:
                     self.fixes_rejected += 1
                     self._warn(f"fix at t={obs.t_ns} ns rejected: {offset_m:.0f} m from the prediction "
                                f"(gate {self.cfg.fix_gate_sigma} sigma)")
                 return None
         self._fix_meas[k] = fm
-        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber_k),
-                                               gtsam.noiseModel.Isotropic.Sigma(2, fm.sigma_h))
+        base = gtsam.noiseModel.Isotropic.Sigma(2, fm.sigma_h) if fm.var_along <= 0.0 else \
+            gtsam.noiseModel.Gaussian.Covariance(fm.cov_en_m2)
+        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber_k), base)
         return factors.linearised_fix(X(k), V(k), B(k), M(k), fm.p0, fm.E, fm.J, fm.v0, fm.b0, fm.M0, noise)
 
     def _vehicle_accel_innovation(self, offset_m: float, fm: _FixMeasurement, pred_sigma_h_m: float) -> None:
@@ -557,7 +668,7 @@ class StarInertialEstimator:
         sigma as a floor online was measured worse for smoothing on the three tuning flights
         (61 / 30 / 94 m against 82 / 59 / 114 m) and is not applied (docs/fusion.md).
         """
-        self._va_samples.append((offset_m**2, fm.var_coef, fm.var_other + pred_sigma_h_m**2 / 2.0))
+        self._va_samples.append((offset_m**2, fm.var_coef, fm.var_other + (pred_sigma_h_m**2 + fm.var_along) / 2.0))
         if len(self._va_samples) % VA_EVERY == 0:
             va = estimate_variance_component(*np.array(self._va_samples[-VA_WINDOW:]).T)
             if va is not None:
@@ -586,7 +697,8 @@ class StarInertialEstimator:
             return None
         fi = self._fix_meas[best]
         noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber_k),
-                                               gtsam.noiseModel.Isotropic.Sigma(2, math.hypot(fm.sigma_h, fi.sigma_h)))
+                                               gtsam.noiseModel.Isotropic.Sigma(2, math.sqrt(
+                                                   fm.sigma_h**2 + fi.sigma_h**2 + fm.var_along + fi.var_along)))
         return factors.linearised_zenith_change((X(best), V(best), B(best), M(best)), (X(k), V(k), B(k), M(k)), fi, fm,
                                                 fm.E, noise)
 
@@ -839,6 +951,7 @@ class StarInertialEstimator:
         pim = gtsam.PreintegratedCombinedMeasurements(params, cur["bias"])
         self.imu.integrate(pim, t_prev, t_ns)
         pose_i, v_i = cur["pose"], cur["v"]
+        self._prev_velocity = (t_prev, np.asarray(v_i))  # the last estimate, for _speed_change_online
         p_i = np.asarray(pose_i.translation())
         g_i = factors.gravitation_and_gradient(p_i)[0]
         pose_j, v_j = predict_state(pim, pose_i, v_i, cur["bias"], g_i)
@@ -1009,6 +1122,7 @@ class StarInertialEstimator:
         bayes_tree = None
         passes = max(1, self.cfg.smoothing_passes)
         for i_pass in range(passes):
+            self._smooth_pass = i_pass
             if i_pass > 0 and self.cfg.estimate_vehicle_accel and self.cfg.use_fixes:
                 # the fixes' noise from their residuals against the last pass's whole-flight estimate
                 va = self._vehicle_accel_from_residuals(values)
@@ -1071,7 +1185,7 @@ class StarInertialEstimator:
             bias = values.atConstantBias(B(k))
             r = fm.residual_m(np.asarray(values.atPose3(X(k)).translation()), np.asarray(values.atVector(V(k))),
                               np.r_[bias.accelerometer(), bias.gyroscope()], values.atRot3(M(k)).matrix())
-            rows.append((float(r @ r), fm.var_coef, fm.var_other))
+            rows.append((float(r @ r), fm.var_coef, fm.var_other + fm.var_along / 2.0))
         return estimate_variance_component(*np.array(rows).T) if rows else None
 
     def _graph_with_fixes(self, values) -> gtsam.NonlinearFactorGraph:
@@ -1088,7 +1202,7 @@ class StarInertialEstimator:
             online = k in self.fix_factor_index or not self.cfg.use_fixes
             f = self._fix_factor(k, self.frames[k], pose.rotation().matrix(), np.asarray(pose.translation()),
                                  np.asarray(values.atVector(V(k))), values.atConstantBias(B(k)),
-                                 values.atRot3(M(k)).matrix(), gate=False, gate_smoothed=not online)
+                                 values.atRot3(M(k)).matrix(), gate=False, gate_smoothed=not online, values=values)
             if f is not None and self.cfg.use_fixes:
                 out.add(f)
                 self._smoothed_fixes.append(k)
