@@ -1074,6 +1074,7 @@ class StarInertialEstimator:
         k = len(self.online_rows)
         if len(self.t) <= k:
             return
+        t_dropped = self.t[k]
         del self.t[k:], self.frame_used[k:], self.frame_index[k:]
         self.frames = {i: o for i, o in self.frames.items() if i < k}
         self.attitude_ok = {i for i in self.attitude_ok if i < k}
@@ -1091,6 +1092,9 @@ class StarInertialEstimator:
         self.transport_factor_index = {kk: moved[i] for kk, i in self.transport_factor_index.items() if i in moved}
         self.imu_factor_index = {kk: moved[i] for kk, i in self.imu_factor_index.items() if i in moved}
         self._fix_meas = {kk: m for kk, m in self._fix_meas.items() if kk < k}
+        self._speed_rate_online.pop(k, None)
+        if self._speed_rates and self._speed_rates[-1][0] == t_dropped:
+            self._speed_rates.pop()  # the dropped frame's change of speed
 
     def record_first(self) -> None:
         pose, v, bias, Mh, cov, cov_p = self._estimate(0)
