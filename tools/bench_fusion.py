@@ -243,7 +243,7 @@ def scenario_consistency(tmp, seeds, args):
 
     The smoothed error is dominated by one slow mode (the position/bias Schuler pair the turns
     pin down), so a 30-minute flight's mean NEES has few degrees of freedom and scatters
-    widely from flight to flight (measured 0.58-1.99 tactical, 0.49-4.59 consumer, smoothed).
+    widely from flight to flight (measured 0.58-2.04 tactical, 0.48-6.14 consumer, smoothed).
     The pooled mean over flights is the figure the [1, 4] aim is checked against.
     """
     minutes = 10 if args.quick else 30

@@ -514,6 +514,9 @@ class StarInertialEstimator:
         error x velocity error) goes into sigma_h. From an unknown start (velocity 0 +- 100 m/s)
         with a consumer gyro's 0.5 deg/s bias not yet known, J_v alone claimed the velocity to
         1 m/s within 5 s while it was 59 m/s off (tuning seed 10).
+
+        values: smoothing, the last pass's estimate (for the change of speed). A change of speed
+        where the velocities show one is taken out too, with an along-track sigma (``_speed_change``).
         """
         m = self._exposure_imu(obs)
         if m is None:

@@ -132,7 +132,7 @@ def linearised_fix(pose_key: int, vel_key: int, bias_key: int, mount_key: int, p
         dm = np.asarray(gtsam.Rot3.Logmap(gtsam.Rot3(M0_T @ values.atRot3(keys[3]).matrix())))
         r = fix_residual(E_h, p, p_fix0, J, v, v0, b, b0, dm)
         if H is not None:
-            H[0] = np.hstack((np.zeros((E_h.shape[1], 3)), E_h.T @ pose.rotation().matrix()))
+            H[0] = np.hstack((np.zeros((2, 3)), E_h.T @ pose.rotation().matrix()))
             H[1] = -Jv
             H[2] = -Jb
             H[3] = -Jm
