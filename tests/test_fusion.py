@@ -285,6 +285,8 @@ def test_config_validation():
         FusionConfig(bias_model="constant")
     with pytest.raises(InputError, match="fix_rate.*plates, gyro"):
         FusionConfig(fix_rate="accelerometer")
+    with pytest.raises(InputError, match="speed_change_floor_m_s2.*positive"):
+        FusionConfig(speed_change_floor_m_s2=float("nan"))
     assert math.isfinite(FusionConfig().huber_k)
     assert isinstance(FrameObservation(0, np.eye(3), np.eye(3)).exposure_s, float)
 
