@@ -606,7 +606,7 @@ class StarInertialEstimator:
         error along the track, which the estimate can be sure of wrongly: taken as it is, it
         fired all through tuning seed 10's cruise and the fixes lost the track (online NEES
         37 -> 103). A change of thrust is a pulse against that slow part, so the median of the
-        window is taken off. Not before SPEED_MIN_SAMPLES keyframes, nor while the track's
+        window is taken off. Not with fewer than SPEED_MIN_SAMPLES frames in it, nor while the track's
         direction is worse than SPEED_MAX_DIRECTION_RAD (the rate would go along the wrong line).
         """
         speed = float(np.linalg.norm(v))
