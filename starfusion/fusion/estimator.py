@@ -89,6 +89,8 @@ STATE_COV_POSITION = slice(3, 6)  # the pose's tangent: body axes
 STATE_COV_VELOCITY = slice(6, 9)
 STATE_COV_ACCEL_BIAS = slice(9, 12)
 STATE_COV_GYRO_BIAS = slice(12, 15)
+# mean Earth radius: R/g turns an error of the vertical's acceleration into one of the fix
+EARTH_RADIUS_M = 6_371_000.0
 # online speed changes (``_speed_change_online``)
 SPEED_WINDOW_S = 120.0
 SPEED_MIN_SAMPLES = 30
@@ -545,7 +547,7 @@ class StarInertialEstimator:
             {"v": dv, "b": db, "m": dm}[which][(j if j < 3 else j - 3 if j < 9 else j - 9)] = step
             pj = self._fix_point(obs, f, w, R, v + dv, b6 + db, m0 + dm, float(h), w_cam, speed_rate)[0]
             J[:, j] = E.T @ (pj - p0) / step
-        re = 6_371_000.0
+        re = EARTH_RADIUS_M
         speed = float(np.linalg.norm(v))
         turn = rate * speed
         if w_cov is None:
@@ -624,7 +626,7 @@ class StarInertialEstimator:
         if dir_sigma > SPEED_MAX_DIRECTION_RAD:
             return 0.0
         u = R.T @ (np.asarray(v) / speed)  # the track, body axes (the pose's and bias's tangents)
-        tilt = earth.STANDARD_GRAVITY_M_S2 / 6_371_000.0
+        tilt = earth.STANDARD_GRAVITY_M_S2 / EARTH_RADIUS_M
         var = u @ state_cov[STATE_COV_ACCEL_BIAS, STATE_COV_ACCEL_BIAS] @ u \
             + tilt**2 * (u @ state_cov[STATE_COV_POSITION, STATE_COV_POSITION] @ u)
         d = s - float(np.median([x for _, x in hist]))
