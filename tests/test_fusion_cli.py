@@ -127,10 +127,11 @@ def test_killed_run_leaves_a_readable_file(rendered, monkeypatch, tmp_path):
     np.testing.assert_array_equal(log.trajectories["online"].t_ns, full.trajectories["online"].t_ns[:len(log.trajectories["online"])])
 
 
-def test_star_flow_in_fast_turns_does_not_drag_the_estimate(tmp_path):
+def test_star_flow_and_trails_in_fast_turns_do_not_drag_the_estimate(tmp_path):
     """The demo's drone turning at 12 deg/s: smeared frames give biased flow, and the mount turns it
     further; the flow factor's sigma carries both, so the flow may not make the estimate worse
-    (it did: 40 km smoothed with flow against 7 km without)."""
+    (it did: 40 km smoothed with flow against 7 km without). The same for the trails within each
+    exposure (the turns' frames have them)."""
     from pathlib import Path
     import warnings
 
@@ -143,14 +144,14 @@ def test_star_flow_in_fast_turns_does_not_drag_the_estimate(tmp_path):
     assert main(["simulate", "--config", str(config), "-o", str(path), "--workers", "2"]) == 0
     log = read_flight_log(path)
     rms = {}
-    for use in (True, False):
+    for flow, trails in ((True, True), (False, True), (True, False)):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            res, _ = fuse_flight_log(log, FusionConfig(use_star_flow=use))
-        out = d / f"flow_{use}.mcap"
+            res, _ = fuse_flight_log(log, FusionConfig(use_star_flow=flow, use_star_trails=trails))
+        out = d / f"flow_{flow}_{trails}.mcap"
         write_fusion_output(out, res)
         fused = read_flight_log(out)
-        rms[use] = evaluate_track(fused.trajectories["smoothed"], log.gnss).horizontal.rms_m
-        if use:
-            assert res.flows_used > 0
-    assert rms[True] < 1.2 * rms[False] + 200.0, rms
+        rms[flow, trails] = evaluate_track(fused.trajectories["smoothed"], log.gnss).horizontal.rms_m
+        assert (res.flows_used > 0) == flow and (res.trails_used > 0) == trails
+    assert rms[True, True] < 1.2 * rms[False, True] + 200.0, rms
+    assert rms[True, True] < 1.2 * rms[True, False] + 200.0, rms

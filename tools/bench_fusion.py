@@ -400,8 +400,8 @@ def scenario_rendered(tmp, seed, args):
     print(f"  rendered: {len(errs)}/{len(fixes)} solved; attitude error RMS per camera axis x/y/z "
           f"{rms(errs[:, 0]):.2f} / {rms(errs[:, 1]):.2f} / {rms(errs[:, 2]):.2f}\" (model {PlateModel().sigma_cam_arcsec})")
     if rates_bad:
-        print(f"  refused frames' body rate: min {min(rates_bad):.1f} deg/s, median {np.median(rates_bad):.1f}; solved up to "
-              f"{max(rates_ok):.1f} deg/s (model refuses above {PlateModel().max_rate_deg_s} deg/s)")
+        print(f"  refused frames' body rate: min {min(rates_bad):.2f} deg/s, median {np.median(rates_bad):.2f}; solved up to "
+              f"{max(rates_ok):.2f} deg/s (model refuses above {PlateModel().max_rate_deg_s} deg/s)")
     rng = np.random.default_rng(seed)
     obs = modelled_observations(log, true_t, rng)
     print(f"  model: {sum(o is not None for o in obs)}/{len(obs)} solved")
@@ -411,14 +411,26 @@ def scenario_rendered(tmp, seed, args):
         warnings.simplefilter("ignore")
         res_nf, _ = fuse_flight_log(log, FusionConfig(imu_grade="tactical", use_star_flow=False))
     report_fusion("rendered, without star flow", log, res_nf)
+    print(f"  star-trail factors: {res.trails_used} (the rate during an exposure from its stars' smear)")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res_nt, _ = fuse_flight_log(log, FusionConfig(imu_grade="tactical", use_star_trails=False))
+    report_fusion("rendered, without star trails", log, res_nt)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res_g, _ = fuse_flight_log(log, FusionConfig(imu_grade="tactical"), start_from_gnss=True)
         res_gn, _ = fuse_flight_log(log, FusionConfig(imu_grade="tactical", use_star_flow=False), start_from_gnss=True)
+        res_gt, _ = fuse_flight_log(log, FusionConfig(imu_grade="tactical", use_star_trails=False), start_from_gnss=True)
+        res_g0, _ = fuse_flight_log(log, FusionConfig(imu_grade="tactical", use_star_flow=False, use_star_trails=False),
+                                    start_from_gnss=True)
     report_fusion("rendered, GNSS start", log, res_g)
     report_fusion("rendered, GNSS start, no star flow", log, res_gn)
-    _gyro_bias_report(log, res_g, "with star flow")
+    report_fusion("rendered, GNSS start, no star trails", log, res_gt)
+    report_fusion("rendered, GNSS start, neither", log, res_g0)
+    _gyro_bias_report(log, res_g, "with star flow and trails")
     _gyro_bias_report(log, res_gn, "without star flow")
+    _gyro_bias_report(log, res_gt, "without star trails")
+    _gyro_bias_report(log, res_g0, "without either")
     stamps = np.asarray(log.frame_times_ns)
     obs = [None if o is None else FrameObservation(int(s), o.ecef_R_cam, o.attitude_cov_cam_rad2, 0.5, 100)
            for o, s in zip(obs, stamps)]

@@ -167,6 +167,7 @@ class FusionConfig:
     coupling: str = "tight"  # "tight": attitude + fix factors; "loose": fix factors only
     use_fixes: bool = True
     use_star_flow: bool = True  # relative rotation between consecutive frames from their stars
+    use_star_trails: bool = True  # the rate during an exposure from its stars' smear (image frames only)
     use_transport_rate: bool = False  # displacement from the change of zenith (ablation; with use_fixes=False)
     # the gyro's scale factor and symmetric axis error from plate-to-plate rotations, applied as
     # estimated online and in full when smoothing (gyro_calibration.py). "auto": on for gyros
@@ -274,6 +275,7 @@ class FusionResult:
     attitudes_rejected: int = 0
     flows_used: int = 0
     transport_factors: int = 0
+    trails_used: int = 0
     gyro_scale: GyroScaleEstimate | None = None
     # the unmodelled vehicle acceleration estimated from the fixes' residuals (None: not estimated)
     vehicle_accel_online: VarianceComponent | None = None
@@ -357,6 +359,7 @@ class StarInertialEstimator:
         self.current: dict | None = None
         self.frame_index: list[int | None] = []
         self.flows_used = 0
+        self.trails_used = 0
         self.imu_factor_index: dict[int, int] = {}  # keyframe k -> index of the IMU factor (k-1, k) in self.graph
         self.gyro_cal = self._gyro_calibrator(imu) if config.calibrates_gyro else None
 
@@ -939,11 +942,14 @@ class StarInertialEstimator:
         cov_p = R @ cov[3:, 3:] @ R.T
         return pose, np.asarray(v), bias, Mr.matrix(), cov, cov_p
 
-    def step(self, t_ns: int, obs: FrameObservation | None, frame_index: int | None = None, flow=None) -> None:
+    def step(self, t_ns: int, obs: FrameObservation | None, frame_index: int | None = None, flow=None,
+             trail=None) -> None:
         """Add the keyframe at ``t_ns`` (with its frame, if solved) and update the online estimate.
 
         frame_index: the frame taken at this keyframe (solved or not); flow(i_prev, i, prev_R_cur_pred)
-        -> StarFlow | None gives the camera's rotation between consecutive frames from their stars.
+        -> StarFlow | None gives the camera's rotation between consecutive frames from their stars;
+        trail(i, guess) -> TrailRate | None the camera's rate during frame i's exposure from its
+        stars' smear, with guess(exposure_s) -> (the gyro's rate in camera axes, its sigma) or None.
         """
         k = len(self.t)
         t_prev = self.t[-1]
@@ -1002,6 +1008,12 @@ class StarInertialEstimator:
                 graph.add(f)
                 self.graph.add(f)
                 self.flows_used += 1
+        if trail is not None and frame_index is not None:
+            f = self._trail_factor(k, t_ns, cur, trail, frame_index)
+            if f is not None:
+                graph.add(f)
+                self.graph.add(f)
+                self.trails_used += 1
         self._add_baro(k, t_ns, graph)
         # a failure here (RuntimeError from GTSAM) is handled by run_fusion: rollback, warning, estimate kept
         self._update(graph, values, stamps)
@@ -1065,6 +1077,49 @@ class StarInertialEstimator:
         noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber_k),
                                                gtsam.noiseModel.Gaussian.Covariance(cov))
         return gtsam.BetweenFactorPose3(X(k - 1), X(k), gtsam.Pose3(gtsam.Rot3(rel), t_rel), noise)
+
+    def _trail_factor(self, k: int, t_ns: int, cur: dict, trail, frame_index: int):
+        """Star trails within the frame's exposure as a prior on the gyro bias B(k) (accelerometer left free).
+
+        The trail gives the camera's inertial rate w_c over the exposure; the gyro reads
+        R_bc w_c + b there, so b = w_gyro - R_bc w_c. Its sigma: the trail's, the gyro's white noise
+        and scale error over the exposure, and the mount's uncertainty turned by the rate. A trail
+        more than 5 sigma (with the bias's own uncertainty) from the gyro is not used.
+        """
+        R_bc = self.R_bc0 @ cur["M"]
+        b_g = np.asarray(cur["bias"].gyroscope())
+        sc = self._last_state_cov
+        bg_var = 0.0 if sc is None else float(np.max(np.linalg.eigvalsh(sc[STATE_COV_GYRO_BIAS, STATE_COV_GYRO_BIAS])))
+        seen: dict = {}
+
+        def guess(exposure_s: float):
+            half = int(0.5 * exposure_s * NS)
+            m = self.imu.mean(t_ns - half, t_ns + half)
+            if m is None or not (exposure_s > 0):
+                return None
+            seen["w"], seen["white"] = m[1], self.noise.gyro_noise_rad_s_rt_hz**2 / max(exposure_s, 0.05)
+            return R_bc.T @ (m[1] - b_g), math.sqrt(seen["white"] + bg_var)
+
+        tr = trail(frame_index, guess)
+        if tr is None or "w" not in seen:
+            return None
+        w = seen["w"]
+        wc = np.asarray(tr.rate_cam_rad_s)
+        S = np.array([[0.0, -wc[2], wc[1]], [wc[2], 0.0, -wc[0]], [-wc[1], wc[0], 0.0]])
+        A = R_bc @ S  # d(R_bc w_c) / d(mount rotation on the camera side), up to sign
+        cov_g = (R_bc @ tr.cov_rad2_s2 @ R_bc.T + A @ self._mount_cov(k - 1) @ A.T
+                 + np.eye(3) * (seen["white"] + (self.noise.gyro_scale_error * float(np.linalg.norm(w))) ** 2))
+        b_meas = w - R_bc @ wc
+        d = b_meas - b_g
+        if float(d @ np.linalg.solve(cov_g + bg_var * np.eye(3), d)) > 25.0:
+            return None
+        cov = np.zeros((6, 6))
+        cov[:3, :3] = np.eye(3) * 1e8  # accelerometer bias: no information
+        cov[3:, 3:] = cov_g
+        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber_k),
+                                               gtsam.noiseModel.Gaussian.Covariance(cov))
+        bias = gtsam.imuBias.ConstantBias(np.asarray(cur["bias"].accelerometer()), b_meas)
+        return gtsam.PriorFactorConstantBias(B(k), bias, noise)
 
     def _mount_cov(self, k: int) -> np.ndarray:
         """Marginal covariance of the mount misalignment M(k) (rad^2, camera side)."""
@@ -1322,7 +1377,7 @@ def _usable(obs: FrameObservation | None, warn: Callable[[str], None]) -> FrameO
 def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_nominal: np.ndarray,
                config: FusionConfig = FusionConfig(), *, baro=None, smooth: bool = True,
                known_start: Callable[[int], KnownState | None] | None = None,
-               flow: Callable | None = None,
+               flow: Callable | None = None, trail: Callable | None = None,
                progress: Callable[[str], None] | None = None,
                on_state: Callable[[int, np.ndarray, np.ndarray], None] | None = None) -> FusionResult:
     """Run the estimator over a recorded flight in time order (as if live), then smooth the whole graph.
@@ -1333,6 +1388,7 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
     refraction), None before the first fix. baro: (t_ns, height_m, sigma_m).
     on_state(t_ns, position_ecef_m, cov_position_ecef_m2): each online state
     as soon as it is estimated (to stream it out; an interrupted run keeps them).
+    flow, trail: star flow between consecutive frames and trails within one (``step``).
     """
     if len(imu) < 2:
         raise InputError("the flight has fewer than 2 IMU samples: the estimator needs /imu")
@@ -1386,7 +1442,7 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
         t1 = time.perf_counter()
         n_rows = len(est.online_rows)
         try:
-            est.step(t, obs, frame_at.get(t), flow)
+            est.step(t, obs, frame_at.get(t), flow, trail)
         except (RuntimeError, InputError) as exc:  # solver failure or a non-finite estimate: keep what was estimated
             est.rollback()
             est._warn(f"the estimator failed at t={t} ns ({str(exc).strip().splitlines()[0]}); "
@@ -1405,6 +1461,6 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
         smoothed, mount, baro_off = est.smooth()
         timing["smooth_s"] = time.perf_counter() - t2
     return FusionResult(online, smoothed, mount, baro_off, tuple(est.warnings), timing, used, est.fixes_rejected,
-                        est.attitudes_rejected, est.flows_used, len(est.transport_factor_index),
+                        est.attitudes_rejected, est.flows_used, len(est.transport_factor_index), est.trails_used,
                         est.gyro_cal.solve() if est.gyro_cal is not None else None,
                         est.vehicle_accel_online, est.vehicle_accel_smoothed)

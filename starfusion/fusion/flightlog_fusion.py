@@ -78,9 +78,12 @@ def fuse_flight_log(log, config: FusionConfig = FusionConfig(), *, smooth: bool 
         warnings.warn(f"flight log: {issue}", stacklevel=2)
     frame_t = np.asarray(log.frame_times_ns, dtype=np.int64)
     fixes: list = [None] * len(frame_t)
+    last_frame: dict = {}  # the frame observe() read last, for its trails (step() follows observe())
 
     def observe(i: int, up_cam: np.ndarray | None) -> FrameObservation | None:
         frame = log.frame(i)
+        last_frame.clear()
+        last_frame[i] = frame
         up = np.array([0.0, 0.0, 1.0]) if up_cam is None else up_cam
         fix = zenith_fix(frame.image, frame.t_ns, camera, up_cam=up, solver=solver)
         fixes[i] = fix
@@ -97,10 +100,22 @@ def fuse_flight_log(log, config: FusionConfig = FusionConfig(), *, smooth: bool 
             return None
         return star_flow(a.stars, b.stars, camera, prev_R_cur_pred)
 
+    def trail(i: int, guess):
+        from starfusion.fusion.star_trails import trail_rate
+
+        frame, fix = last_frame.get(i), fixes[i]
+        if frame is None or fix is None or fix.stars is None:
+            return None
+        exposure = frame.exposure_s if np.isfinite(frame.exposure_s) else 0.5
+        g = guess(exposure)
+        if g is None:
+            return None
+        return trail_rate(frame.image, fix.stars, camera, exposure, *g)
+
     known = known_start_from_gnss(log) if start_from_gnss else None
     result = run_fusion(log.imu, frame_t, observe, body_R_cam, config, baro=baro, smooth=smooth, known_start=known,
-                        flow=flow if config.use_star_flow else None, progress=progress,
-                        on_state=on_state)
+                        flow=flow if config.use_star_flow else None, trail=trail if config.use_star_trails else None,
+                        progress=progress, on_state=on_state)
     return result, fixes
 
 
@@ -194,7 +209,8 @@ def _gyro_scale_metadata(result: FusionResult) -> dict[str, str]:
 
 def fusion_summary(result: FusionResult) -> str:
     mis = np.degrees(result.mount_misalignment_rad) * 3600
-    parts = [f"{result.frames_used} frames used", f"{result.flows_used} star-flow factors"]
+    parts = [f"{result.frames_used} frames used", f"{result.flows_used} star-flow factors",
+             f"{result.trails_used} star-trail factors"]
     if result.fixes_rejected or result.attitudes_rejected:
         parts.append(f"{result.fixes_rejected} fixes and {result.attitudes_rejected} plate attitudes rejected")
     parts.append("camera mount misalignment estimate " + ", ".join(f"{x:+.0f}\"" for x in mis))
