@@ -443,6 +443,11 @@ def _fusion_args(p) -> None:
     p.add_argument("--gyro-calibration", choices=("auto", "on", "off"), default="auto",
                    help="estimate the gyro's scale factor and axis error from plate-to-plate rotations; "
                         "auto (default): on for consumer MEMS, off for tactical and better (measured: docs/fusion.md)")
+    p.add_argument("--star-flow", action=argparse.BooleanOptionalAction, default=True,
+                   help="the camera's rotation between consecutive frames from the stars they share (default: on)")
+    p.add_argument("--star-trails", action=argparse.BooleanOptionalAction, default=True,
+                   help="the camera's rate during each exposure from its stars' smear (default: on; measured to "
+                        "add nothing on the benchmark flights: docs/fusion.md)")
 
 
 def _fusion_config(args, **kw):
@@ -452,7 +457,8 @@ def _fusion_config(args, **kw):
                         vehicle_accel_sigma_m_s2=args.vehicle_accel_sigma,
                         estimate_vehicle_accel=args.estimate_vehicle_accel,
                         keyframe_interval_s=args.keyframe_interval_s, bias_model=args.bias_model,
-                        gyro_calibration=args.gyro_calibration, **kw)
+                        gyro_calibration=args.gyro_calibration, use_star_flow=args.star_flow,
+                        use_star_trails=args.star_trails, **kw)
 
 
 def _run_fusion_cmd(args, *, smooth: bool, estimators: tuple[str, ...], **kw) -> int:
