@@ -168,7 +168,7 @@ def fit_trail_rate(moments: TrailMoments, camera: CameraModel, exposure_s: float
     if float(np.linalg.norm(A_c @ w)) < 0.5 * min_trail_px:
         return None  # the gyro says the trails are too short to fit (and the fit's gradient vanishes at 0)
     keep = np.ones(len(m), bool)
-    for it in range(30):
+    for _ in range(30):
         h, H = _model(A, w)
         r = m - h
         Hk, rk = H[keep].reshape(-1, 3), r[keep].reshape(-1)
