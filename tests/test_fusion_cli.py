@@ -155,5 +155,10 @@ def test_star_flow_and_trails_in_fast_turns_do_not_drag_the_estimate(tmp_path):
         fused = read_flight_log(out)
         rms[flow, trails] = evaluate_track(fused.trajectories["smoothed"], log.gnss).horizontal.rms_m
         assert (res.flows_used > 0) == flow and (res.trails_used > 0) == trails
+        if trails:  # each trail factor's gyro bias against the truth, 3 axes: chi-square mean 3 (7 factors)
+            t_tb = np.array([t for t, _, _ in res.trail_biases])
+            j = np.clip(np.searchsorted(log.truth.t_ns, t_tb), 0, len(log.truth.t_ns) - 1)
+            err = np.array([b for _, b, _ in res.trail_biases]) - log.truth.gyro_bias_rad_s[j]
+            assert np.mean([e @ np.linalg.solve(c, e) for e, (_, _, c) in zip(err, res.trail_biases)]) < 9.0
     assert rms[True, True] < 1.2 * rms[False, True] + 200.0, rms
     assert rms[True, True] < 1.2 * rms[True, False] + 200.0, rms

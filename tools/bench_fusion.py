@@ -412,6 +412,17 @@ def scenario_rendered(tmp, seed, args):
         res_nf, _ = fuse_flight_log(log, FusionConfig(imu_grade="tactical", use_star_flow=False))
     report_fusion("rendered, without star flow", log, res_nf)
     print(f"  star-trail factors: {res.trails_used} (the rate during an exposure from its stars' smear)")
+    if res.trail_biases:
+        tb_t = np.array([t for t, _, _ in res.trail_biases])
+        j = np.clip(np.searchsorted(log.truth.t_ns, tb_t), 0, len(log.truth.t_ns) - 1)
+        e = np.array([b for _, b, _ in res.trail_biases]) - log.truth.gyro_bias_rad_s[j]
+        nees = [float(d @ np.linalg.solve(c, d)) for d, (_, _, c) in zip(e, res.trail_biases)]
+        sig = np.array([np.sqrt(np.diag(c)) for _, _, c in res.trail_biases])
+        deg_h = math.degrees(1.0) * 3600.0
+        print(f"  trail factors' gyro bias vs truth: error RMS x/y/z {rms(e[:, 0]) * deg_h:.0f} / {rms(e[:, 1]) * deg_h:.0f} / "
+              f"{rms(e[:, 2]) * deg_h:.0f} deg/h, median sigma {np.median(sig[:, 0]) * deg_h:.0f} / "
+              f"{np.median(sig[:, 1]) * deg_h:.0f} / {np.median(sig[:, 2]) * deg_h:.0f} deg/h, mean NEES (3 axes) "
+              f"{np.mean(nees):.2f} (3 ideal)")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res_nt, _ = fuse_flight_log(log, FusionConfig(imu_grade="tactical", use_star_trails=False))

@@ -276,6 +276,8 @@ class FusionResult:
     flows_used: int = 0
     transport_factors: int = 0
     trails_used: int = 0
+    # each trail factor's gyro bias (t_ns, rad/s, 3x3 covariance): to check it against the truth
+    trail_biases: tuple = ()
     gyro_scale: GyroScaleEstimate | None = None
     # the unmodelled vehicle acceleration estimated from the fixes' residuals (None: not estimated)
     vehicle_accel_online: VarianceComponent | None = None
@@ -360,6 +362,7 @@ class StarInertialEstimator:
         self.frame_index: list[int | None] = []
         self.flows_used = 0
         self.trails_used = 0
+        self.trail_biases: list[tuple[int, np.ndarray, np.ndarray]] = []  # (t_ns, gyro bias, 3x3 cov): what each said
         self.imu_factor_index: dict[int, int] = {}  # keyframe k -> index of the IMU factor (k-1, k) in self.graph
         self.gyro_cal = self._gyro_calibrator(imu) if config.calibrates_gyro else None
 
@@ -1119,6 +1122,7 @@ class StarInertialEstimator:
         noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber_k),
                                                gtsam.noiseModel.Gaussian.Covariance(cov))
         bias = gtsam.imuBias.ConstantBias(np.asarray(cur["bias"].accelerometer()), b_meas)
+        self.trail_biases.append((t_ns, b_meas, cov_g))
         return gtsam.PriorFactorConstantBias(B(k), bias, noise)
 
     def _mount_cov(self, k: int) -> np.ndarray:
@@ -1153,6 +1157,8 @@ class StarInertialEstimator:
         self.imu_factor_index = {kk: moved[i] for kk, i in self.imu_factor_index.items() if i in moved}
         self._fix_meas = {kk: m for kk, m in self._fix_meas.items() if kk < k}
         self._speed_rate_online.pop(k, None)
+        self.trail_biases = [e for e in self.trail_biases if e[0] < t_dropped]
+        self.trails_used = len(self.trail_biases)
         if self._speed_rates and self._speed_rates[-1][0] == t_dropped:
             self._speed_rates.pop()  # the dropped frame's change of speed
 
@@ -1462,5 +1468,5 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
         timing["smooth_s"] = time.perf_counter() - t2
     return FusionResult(online, smoothed, mount, baro_off, tuple(est.warnings), timing, used, est.fixes_rejected,
                         est.attitudes_rejected, est.flows_used, len(est.transport_factor_index), est.trails_used,
-                        est.gyro_cal.solve() if est.gyro_cal is not None else None,
+                        tuple(est.trail_biases), est.gyro_cal.solve() if est.gyro_cal is not None else None,
                         est.vehicle_accel_online, est.vehicle_accel_smoothed)
