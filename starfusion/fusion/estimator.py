@@ -1103,7 +1103,10 @@ class StarInertialEstimator:
             seen["w"], seen["white"] = m[1], self.noise.gyro_noise_rad_s_rt_hz**2 / max(exposure_s, 0.05)
             return R_bc.T @ (m[1] - b_g), math.sqrt(seen["white"] + bg_var)
 
-        tr = trail(frame_index, guess)
+        try:
+            tr = trail(frame_index, guess)
+        except np.linalg.LinAlgError:  # a degenerate star field: no trail rate, not a failed run
+            return None
         if tr is None or "w" not in seen:
             return None
         w = seen["w"]
