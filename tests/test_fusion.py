@@ -287,6 +287,8 @@ def test_config_validation():
         FusionConfig(fix_rate="accelerometer")
     with pytest.raises(InputError, match="speed_change_floor_m_s2.*positive"):
         FusionConfig(speed_change_floor_m_s2=float("nan"))
+    with pytest.raises(InputError, match="online_relinearise_s"):
+        FusionConfig(online_relinearise_s=-1.0)
     assert math.isfinite(FusionConfig().huber_k)
     assert isinstance(FrameObservation(0, np.eye(3), np.eye(3)).exposure_s, float)
 
@@ -531,3 +533,23 @@ def test_smoothing_takes_a_speed_change_out_of_the_fix(tmp_path):
     est._smooth_pass = 0  # the first pass starts from the online estimates: their speed changes
     first_pass = fix(k_fast, True)[0]
     assert first_pass.var_along == pytest.approx(first_pass.var_coef * est._speed_rate_online[k_fast] ** 2, rel=1e-9)
+
+
+def test_online_relinearisation_uses_only_past_data(flight):
+    """The online re-solve (``online_relinearise_s``) at 60, 120 and 240 s: the online states up to a
+    time are the same whether or not the frames after it exist (nothing from the future), and the
+    estimate stays as good as without it."""
+    log, t, obs = flight
+    cfg = FusionConfig(online_relinearise_s=60.0)
+    full = _run(log, t, obs, cfg=cfg, smooth=False)
+    assert full.online_relinearisations == 2  # 60 and 120 s after the start (the flight ends before 240 s)
+    cut = int(t[0]) + 150 * NS
+    part = _run(log, t, [o if tt <= cut else None for o, tt in zip(obs, t)], cfg=cfg, smooth=False)
+    upto = full.online.t_ns <= cut
+    np.testing.assert_array_equal(part.online.t_ns[:upto.sum()], full.online.t_ns[upto])
+    np.testing.assert_allclose(part.online.position_ecef_m[:upto.sum()], full.online.position_ecef_m[upto], rtol=0, atol=1e-6)
+    off = _run(log, t, obs, cfg=FusionConfig(online_relinearise_s=0.0), smooth=False)
+    assert off.online_relinearisations == 0
+    late = (full.online.t_ns - full.online.t_ns[0]) > 150 * NS
+    assert np.sqrt(np.mean(_horizontal_error_m(log, full.online)[late] ** 2)) < \
+        1.2 * np.sqrt(np.mean(_horizontal_error_m(log, off.online)[late] ** 2)) + 50.0

@@ -203,6 +203,12 @@ class FusionConfig:
     # many seconds (measured slower than full iSAM2 here, so 0 = full iSAM2)
     fixed_lag_s: float = 0.0
     smoothing_passes: int = 2
+    # online: iSAM2 keeps each factor linearised where it was added (it relinearises only km-scale
+    # moves); from an unknown start those points are tens of km and mrad off. At this time after
+    # the start, and then at every doubling of it, the graph so far is solved again by Gauss-Newton
+    # (fix factors rebuilt at the estimate, only past data) and iSAM2 restarts from it. 0: never.
+    # Full iSAM2 only (fixed_lag_s = 0). Chosen on the tuning flights: docs/fusion.md "Online re-solve"
+    online_relinearise_s: float = 120.0
     # the body rate in the fix's vehicle acceleration (w x v): "plates", from the solved frames
     # around the fix where they are sharper than the gyro (centred when smoothing, extrapolated
     # from the two before online); "gyro": the gyro over the exposure. docs/fusion.md
@@ -240,6 +246,8 @@ class FusionConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise InputError(f"FusionConfig.{name}={v!r}: pass a positive number")
+        if not (isinstance(self.online_relinearise_s, (int, float)) and 0 <= self.online_relinearise_s < math.inf):
+            raise InputError(f"online_relinearise_s={self.online_relinearise_s!r}: pass 0 (never) or seconds after the start")
         if not (self.fixed_lag_s >= 0):
             raise InputError(f"fixed_lag_s={self.fixed_lag_s}: pass 0 (full iSAM2) or a lag in seconds")
 
@@ -278,6 +286,7 @@ class FusionResult:
     trails_used: int = 0
     # each trail factor's gyro bias (t_ns, rad/s, 3x3 covariance): to check it against the truth
     trail_biases: tuple = ()
+    online_relinearisations: int = 0
     gyro_scale: GyroScaleEstimate | None = None
     # the unmodelled vehicle acceleration estimated from the fixes' residuals (None: not estimated)
     vehicle_accel_online: VarianceComponent | None = None
@@ -344,6 +353,8 @@ class StarInertialEstimator:
             self.smoother = None
         self.isam = gtsam.ISAM2(_isam_params())
         self._smooth_pass = -1  # the smoothing pass running (``_speed_change``)
+        self._next_relinearise_s = config.online_relinearise_s
+        self.relinearisations = 0
         self._prev_velocity: tuple[int, np.ndarray] | None = None
         self._speed_rate_online: dict[int, float] = {}  # keyframe -> what its fix took out online
         self._speed_rates: collections.deque[tuple[int, float]] = collections.deque()  # online (t_ns, m/s^2)
@@ -1020,6 +1031,9 @@ class StarInertialEstimator:
         self._add_baro(k, t_ns, graph)
         # a failure here (RuntimeError from GTSAM) is handled by run_fusion: rollback, warning, estimate kept
         self._update(graph, values, stamps)
+        if self._next_relinearise_s > 0 and self.smoother is None and (t_ns - self.t[0]) / NS >= self._next_relinearise_s:
+            self._relinearise_online()
+            self._next_relinearise_s *= 2.0
         pose, v, bias, Mh, cov, cov_p = self._estimate(k)
         if not (np.all(np.isfinite(np.asarray(pose.translation()))) and np.all(np.isfinite(cov_p))):
             raise InputError("non-finite estimate")
@@ -1037,6 +1051,27 @@ class StarInertialEstimator:
         self.current = dict(pose=pose, v=v, bias=bias, M=Mh, z=z, c=c)
         self.online_rows.append((t_ns, np.asarray(pose.translation()), v, pose.rotation().matrix(), bias.accelerometer(),
                                  bias.gyroscope(), cov_p, obs is not None, Mh, z, c))
+
+    def _relinearise_online(self) -> None:
+        """Gauss-Newton over the graph so far from the online estimate, then iSAM2 restarted there.
+
+        Causal: only the keyframes up to now. The fix factors are rebuilt at the estimate with the
+        online speed changes (as the first smoothing pass); fixes the online gate refused are
+        retried against it (as when smoothing).
+        """
+        values = self.isam.calculateEstimate()
+        self._smooth_pass = 0
+        try:
+            graph = self._graph_with_fixes(values) if (self._fix_meas or self.gyro_cal is not None) else self.graph
+            values, _ = self._gauss_newton(graph, values, label="online re-solve")
+        finally:
+            self._smooth_pass = -1
+        k = len(self.t) - 1
+        newest = [key for key in (X(k), V(k), B(k), M(k), Z(k), C(k)) if values.exists(key)]
+        self.isam = gtsam.ISAM2(_isam_params())
+        self._frozen = FrozenFactors()
+        self._frozen.update(self._isam_update, self.isam.getLinearizationPoint, graph, values, {}, newest)
+        self.relinearisations += 1
 
     def _cam_delta(self, pim, cur) -> np.ndarray:
         """Gyro-predicted inertial rotation camera(k-1) <- camera(k)."""
@@ -1203,30 +1238,7 @@ class StarInertialEstimator:
                     self.vehicle_accel_var = va.variance
                     self.vehicle_accel_smoothed = va
             graph = self._graph_with_fixes(values) if (self._fix_meas or self.gyro_cal is not None) else self.graph
-            ordering = graph.orderingCOLAMD()
-            err = graph.error(values)
-            for _ in range(3):
-                bayes_tree = graph.linearize(values).eliminateMultifrontal(ordering, gtsam.EliminateQR)
-                delta = bayes_tree.optimize()
-                trial = values.retract(delta)
-                err_trial = graph.error(trial)
-                # a full step can overshoot where the Huber weights change within it (fixes whose
-                # sigma the residuals just shrank): halve it, up to 1/8, before giving up
-                full = delta
-                for step in (0.5, 0.25, 0.125):
-                    if np.isfinite(err_trial) and err_trial <= err:
-                        break
-                    delta = full.scale(step)
-                    trial = values.retract(delta)
-                    err_trial = graph.error(trial)
-                if not np.isfinite(err_trial) or err_trial > err:  # no step that helps: keep
-                    if not err_trial <= err * (1.0 + 1e-3):  # not merely converged (equal to rounding)
-                        self._warn(f"smoothing: a Gauss-Newton step raised the cost ({err:.4g} -> {err_trial:.4g}) "
-                                   "even at 1/8 of it; kept the previous estimate")
-                    break
-                values, err = trial, err_trial
-                if max(np.max(np.abs(delta.at(X(k))[3:])) for k in range(0, n, max(1, n // 50))) < 0.5:
-                    break
+            values, ordering = self._gauss_newton(graph, values)
         # Marginals from a QR elimination at the final estimate: each variable's marginal is a
         # conditional R (information R^T R). The Bayes tree's own marginalCovariance uses
         # Cholesky, which throws here; a fresh iSAM2 for its marginals was 10x slower.
@@ -1249,6 +1261,37 @@ class StarInertialEstimator:
                          bias.accelerometer(), bias.gyroscope(), R @ cov[3:, 3:] @ R.T, self.frame_used[k]))
         return (_rows_to_trajectory("smoothed", rows), _mount_rotvec(values.atRot3(M(n - 1)).matrix()),
                 float(values.atVector(Z(n - 1))[0]))
+
+    def _gauss_newton(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, iterations: int = 3,
+                      label: str = "smoothing") -> tuple[gtsam.Values, gtsam.Ordering]:
+        """Gauss-Newton with QR from ``values`` (LM crawled here: its damping fights the weakly
+        observable bias/position mode); a step that raises the cost is halved, down to 1/8."""
+        n = len(self.t)
+        ordering = graph.orderingCOLAMD()
+        err = graph.error(values)
+        for _ in range(iterations):
+            bayes_tree = graph.linearize(values).eliminateMultifrontal(ordering, gtsam.EliminateQR)
+            delta = bayes_tree.optimize()
+            trial = values.retract(delta)
+            err_trial = graph.error(trial)
+            # a full step can overshoot where the Huber weights change within it (fixes whose
+            # sigma the residuals just shrank): halve it, up to 1/8, before giving up
+            full = delta
+            for step in (0.5, 0.25, 0.125):
+                if np.isfinite(err_trial) and err_trial <= err:
+                    break
+                delta = full.scale(step)
+                trial = values.retract(delta)
+                err_trial = graph.error(trial)
+            if not np.isfinite(err_trial) or err_trial > err:  # no step that helps: keep
+                if not err_trial <= err * (1.0 + 1e-3):  # not merely converged (equal to rounding)
+                    self._warn(f"{label}: a Gauss-Newton step raised the cost ({err:.4g} -> {err_trial:.4g}) "
+                               "even at 1/8 of it; kept the previous estimate")
+                break
+            values, err = trial, err_trial
+            if max(np.max(np.abs(delta.at(X(k))[3:])) for k in range(0, n, max(1, n // 50))) < 0.5:
+                break
+        return values, ordering
 
     def _vehicle_accel_from_residuals(self, values) -> VarianceComponent | None:
         """The vehicle-acceleration variance from the fixes in the graph, against ``values``."""
@@ -1471,5 +1514,6 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
         timing["smooth_s"] = time.perf_counter() - t2
     return FusionResult(online, smoothed, mount, baro_off, tuple(est.warnings), timing, used, est.fixes_rejected,
                         est.attitudes_rejected, est.flows_used, len(est.transport_factor_index), est.trails_used,
-                        tuple(est.trail_biases), est.gyro_cal.solve() if est.gyro_cal is not None else None,
+                        tuple(est.trail_biases), est.relinearisations,
+                        est.gyro_cal.solve() if est.gyro_cal is not None else None,
                         est.vehicle_accel_online, est.vehicle_accel_smoothed)

@@ -69,9 +69,10 @@ class FrozenFactors:
         self._by_key: dict[int, set[int]] = {}  # key -> iSAM2 indices of the frozen factors on it
 
     def update(self, update: Update, theta: Callable[[], gtsam.Values], graph: gtsam.NonlinearFactorGraph,
-               values: gtsam.Values, stamps: dict) -> None:
+               values: gtsam.Values, stamps: dict, last: list[int] | None = None) -> None:
         """``update`` (see Update) with the custom factors of ``graph`` frozen; ``theta()``: the
-        estimator's linearisation point; ``values``: the new states, kept last in the refreeze."""
+        estimator's linearisation point; ``values``: the new states, kept last in the refreeze
+        (``last``: the keys to eliminate last in the first update, default iSAM2's)."""
         online = gtsam.NonlinearFactorGraph()
         added = []
         for i in range(graph.size()):
@@ -81,7 +82,7 @@ class FrozenFactors:
                 added.append((online.size(), f, lin))
                 f = frozen(f, lin)
             online.add(f)
-        indices, marked = update(online, values, stamps, [])
+        indices, marked = update(online, values, stamps, [], last)
         for i, f, lin in added:
             self._add(indices[i], f, lin)
         # one more update at most: iSAM2's next relinearisation check is relinearizeSkip updates away
