@@ -553,3 +553,18 @@ def test_online_relinearisation_uses_only_past_data(flight):
     late = (full.online.t_ns - full.online.t_ns[0]) > 150 * NS
     assert np.sqrt(np.mean(_horizontal_error_m(log, full.online)[late] ** 2)) < \
         1.2 * np.sqrt(np.mean(_horizontal_error_m(log, off.online)[late] ** 2)) + 50.0
+
+
+def test_online_resolve_failure_is_a_warning_not_the_end(flight, monkeypatch):
+    """GTSAM throwing inside the online re-solve: a warning, iSAM2 goes on as it was, the flight is estimated to its end."""
+    from starfusion.fusion.estimator import StarInertialEstimator
+
+    def boom(self, graph, values, iterations=3, label=""):
+        raise RuntimeError("Indeterminant linear system detected")
+
+    monkeypatch.setattr(StarInertialEstimator, "_gauss_newton", boom)
+    log, t, obs = flight
+    with pytest.warns(UserWarning, match="online re-solve at t=.* failed.*goes on as it was"):
+        res = _run(log, t, obs, cfg=FusionConfig(online_relinearise_s=60.0), smooth=False)
+    assert res.online_relinearisations == 0
+    assert res.online.t_ns[-1] >= t[-10]  # not cut short at the first re-solve

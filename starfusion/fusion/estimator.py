@@ -1059,18 +1059,23 @@ class StarInertialEstimator:
         online speed changes (as the first smoothing pass); fixes the online gate refused are
         retried against it (as when smoothing).
         """
+        old = self.isam, self._frozen
         values = self.isam.calculateEstimate()
         self._smooth_pass = 0
         try:
             graph = self._graph_with_fixes(values) if (self._fix_meas or self.gyro_cal is not None) else self.graph
             values, _ = self._gauss_newton(graph, values, label="online re-solve")
+            k = len(self.t) - 1
+            newest = [key for key in (X(k), V(k), B(k), M(k), Z(k), C(k)) if values.exists(key)]
+            self.isam, self._frozen = gtsam.ISAM2(_isam_params()), FrozenFactors()
+            self._frozen.update(self._isam_update, self.isam.getLinearizationPoint, graph, values, {}, newest)
+        except RuntimeError as exc:  # e.g. an indeterminate system: the online estimate goes on without it
+            self.isam, self._frozen = old
+            self._warn(f"online re-solve at t={self.t[-1]} ns failed ({str(exc).strip().splitlines()[0]}); "
+                       "iSAM2 goes on as it was")
+            return
         finally:
             self._smooth_pass = -1
-        k = len(self.t) - 1
-        newest = [key for key in (X(k), V(k), B(k), M(k), Z(k), C(k)) if values.exists(key)]
-        self.isam = gtsam.ISAM2(_isam_params())
-        self._frozen = FrozenFactors()
-        self._frozen.update(self._isam_update, self.isam.getLinearizationPoint, graph, values, {}, newest)
         self.relinearisations += 1
 
     def _cam_delta(self, pim, cur) -> np.ndarray:
