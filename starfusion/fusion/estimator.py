@@ -53,6 +53,7 @@ from starfusion.fusion import factors
 from starfusion.fusion.frozen import FrozenFactors
 from starfusion.fusion.gyro_calibration import GyroScaleCalibrator, GyroScaleEstimate
 from starfusion.fusion.variance import VarianceComponent, estimate_variance_component
+from starfusion.strapdown import skew
 from starfusion.fusion.preintegration import (  # noqa: F401 (re-exported)
     NS,
     ImuNoise,
@@ -372,7 +373,6 @@ class StarInertialEstimator:
         self.current: dict | None = None
         self.frame_index: list[int | None] = []
         self.flows_used = 0
-        self.trails_used = 0
         self.trail_biases: list[tuple[int, np.ndarray, np.ndarray]] = []  # (t_ns, gyro bias, 3x3 cov): what each said
         self.imu_factor_index: dict[int, int] = {}  # keyframe k -> index of the IMU factor (k-1, k) in self.graph
         self.gyro_cal = self._gyro_calibrator(imu) if config.calibrates_gyro else None
@@ -504,16 +504,16 @@ class StarInertialEstimator:
         noise2 = bend_gain**2 * float(np.trace(ca / dt_a**2 + cb / dt_b**2 + cc * (1.0 / dt_a + 1.0 / dt_b) ** 2))
         jitter = math.sqrt(2.0) * self.cfg.frame_time_sigma_s * float(np.linalg.norm(w)) / (dt_a + dt_b)
         cov = plates + (jitter**2 + max(bend2 - noise2, 0.0)) * np.eye(3)
-        sg = self._gyro_rate_sigma(self.frames[k])
+        sg = self._gyro_rate_sigma(self.frames[k].exposure_s)
         if np.max(np.linalg.eigvalsh(cov)) >= sg**2:
             return None
         if i1 != k and (gyro_cam is None or np.linalg.norm(w - gyro_cam) > 3.0 * math.sqrt(sg**2 + gyro_bias_var)):
             return None
         return w, cov
 
-    def _gyro_rate_sigma(self, obs: FrameObservation) -> float:
-        """The white noise of the gyro's mean rate over the frame's exposure (rad/s)."""
-        return self.noise.gyro_noise_rad_s_rt_hz / math.sqrt(max(obs.exposure_s, 0.05))
+    def _gyro_rate_sigma(self, exposure_s: float) -> float:
+        """The white noise of the gyro's mean rate over an exposure (rad/s)."""
+        return self.noise.gyro_noise_rad_s_rt_hz / math.sqrt(max(exposure_s, 0.05))
 
     def _fix_measurement(self, k: int, obs: FrameObservation, R: np.ndarray, p: np.ndarray, v: np.ndarray, bias,
                          M_hat: np.ndarray, state_cov: np.ndarray | None = None,
@@ -568,7 +568,7 @@ class StarInertialEstimator:
         speed = float(np.linalg.norm(v))
         turn = rate * speed
         if w_cov is None:
-            sw = self._gyro_rate_sigma(obs)
+            sw = self._gyro_rate_sigma(obs.exposure_s)
         else:
             sw = math.sqrt(max(float(np.max(np.linalg.eigvalsh(w_cov))), 0.0))
         sa2 = (0.05 * turn) ** 2 + (sw * speed) ** 2  # the modelled part; the vehicle's own below
@@ -1027,7 +1027,6 @@ class StarInertialEstimator:
             if f is not None:
                 graph.add(f)
                 self.graph.add(f)
-                self.trails_used += 1
         self._add_baro(k, t_ns, graph)
         # a failure here (RuntimeError from GTSAM) is handled by run_fusion: rollback, warning, estimate kept
         self._update(graph, values, stamps)
@@ -1063,7 +1062,7 @@ class StarInertialEstimator:
         values = self.isam.calculateEstimate()
         self._smooth_pass = 0
         try:
-            graph = self._graph_with_fixes(values) if (self._fix_meas or self.gyro_cal is not None) else self.graph
+            graph = self._graph_with_fixes(values)
             values, _ = self._gauss_newton(graph, values, label="online re-solve")
             k = len(self.t) - 1
             newest = [key for key in (X(k), V(k), B(k), M(k), Z(k), C(k)) if values.exists(key)]
@@ -1140,7 +1139,7 @@ class StarInertialEstimator:
             m = self.imu.mean(t_ns - half, t_ns + half)
             if m is None or not (exposure_s > 0):
                 return None
-            seen["w"], seen["white"] = m[1], self.noise.gyro_noise_rad_s_rt_hz**2 / max(exposure_s, 0.05)
+            seen["w"], seen["white"] = m[1], self._gyro_rate_sigma(exposure_s) ** 2
             return R_bc.T @ (m[1] - b_g), math.sqrt(seen["white"] + bg_var)
 
         try:
@@ -1151,8 +1150,7 @@ class StarInertialEstimator:
             return None
         w = seen["w"]
         wc = np.asarray(tr.rate_cam_rad_s)
-        S = np.array([[0.0, -wc[2], wc[1]], [wc[2], 0.0, -wc[0]], [-wc[1], wc[0], 0.0]])
-        A = R_bc @ S  # d(R_bc w_c) / d(mount rotation on the camera side), up to sign
+        A = R_bc @ skew(wc)  # d(R_bc w_c) / d(mount rotation on the camera side), up to sign
         cov_g = (R_bc @ tr.cov_rad2_s2 @ R_bc.T + A @ self._mount_cov(k - 1) @ A.T
                  + np.eye(3) * (seen["white"] + (self.noise.gyro_scale_error * float(np.linalg.norm(w))) ** 2))
         b_meas = w - R_bc @ wc
@@ -1201,7 +1199,6 @@ class StarInertialEstimator:
         self._fix_meas = {kk: m for kk, m in self._fix_meas.items() if kk < k}
         self._speed_rate_online.pop(k, None)
         self.trail_biases = [e for e in self.trail_biases if e[0] < t_dropped]
-        self.trails_used = len(self.trail_biases)
         if self._speed_rates and self._speed_rates[-1][0] == t_dropped:
             self._speed_rates.pop()  # the dropped frame's change of speed
 
@@ -1242,7 +1239,7 @@ class StarInertialEstimator:
                 if va is not None:
                     self.vehicle_accel_var = va.variance
                     self.vehicle_accel_smoothed = va
-            graph = self._graph_with_fixes(values) if (self._fix_meas or self.gyro_cal is not None) else self.graph
+            graph = self._graph_with_fixes(values)
             values, ordering = self._gauss_newton(graph, values)
         # Marginals from a QR elimination at the final estimate: each variable's marginal is a
         # conditional R (information R^T R). The Bayes tree's own marginalCovariance uses
@@ -1310,9 +1307,12 @@ class StarInertialEstimator:
         return estimate_variance_component(*np.array(rows).T) if rows else None
 
     def _graph_with_fixes(self, values) -> gtsam.NonlinearFactorGraph:
-        """The graph with every fix (and transport-rate) factor rebuilt at the current estimate."""
-        out = gtsam.NonlinearFactorGraph()
+        """The graph with every fix (and transport-rate) factor rebuilt at the current estimate
+        (the graph itself when there is nothing to rebuild: no fix and no gyro calibration)."""
         self._smoothed_fixes = []
+        if not (self._fix_meas or self.gyro_cal is not None):
+            return self.graph
+        out = gtsam.NonlinearFactorGraph()
         rebuilt = set(self.fix_factor_index.values()) | set(self.transport_factor_index.values())
         imu_factors = self._reintegrated_imu_factors(values) if self.gyro_cal is not None else {}
         for i in range(self.graph.size()):
@@ -1518,7 +1518,7 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
         smoothed, mount, baro_off = est.smooth()
         timing["smooth_s"] = time.perf_counter() - t2
     return FusionResult(online, smoothed, mount, baro_off, tuple(est.warnings), timing, used, est.fixes_rejected,
-                        est.attitudes_rejected, est.flows_used, len(est.transport_factor_index), est.trails_used,
+                        est.attitudes_rejected, est.flows_used, len(est.transport_factor_index), len(est.trail_biases),
                         tuple(est.trail_biases), est.relinearisations,
                         est.gyro_cal.solve() if est.gyro_cal is not None else None,
                         est.vehicle_accel_online, est.vehicle_accel_smoothed)

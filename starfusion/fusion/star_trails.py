@@ -23,6 +23,7 @@ import numpy as np
 
 from starfusion.camera import CameraModel
 from starfusion.stars import StarList
+from starfusion.strapdown import skew
 
 # The 3-sigma pixel threshold clips a trail's faint ends: tools/bench_trails.py measures the
 # rate low by 6 / 1.5 / 0.3 / 3 % at 0.05 / 0.2 / 1 / 3 deg/s. Not corrected (it depends on
@@ -138,10 +139,7 @@ def trail_design(camera: CameraModel, x_px, y_px, exposure_s: float) -> np.ndarr
     J[:, 0, 2] = -camera.fx_px * x / z
     J[:, 1, 1] = camera.fy_px / z
     J[:, 1, 2] = -camera.fy_px * y / z
-    skew = np.zeros((len(u), 3, 3))
-    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -u[:, 2], u[:, 1], -u[:, 0]
-    skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = u[:, 2], -u[:, 1], u[:, 0]
-    return exposure_s * J @ skew
+    return exposure_s * J @ skew(u)
 
 
 def _model(A: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
