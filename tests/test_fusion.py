@@ -289,6 +289,11 @@ def test_config_validation():
         FusionConfig(speed_change_floor_m_s2=float("nan"))
     with pytest.raises(InputError, match="online_relinearise_s"):
         FusionConfig(online_relinearise_s=-1.0)
+    with pytest.raises(InputError, match="online_relinearise_dense_s.*positive"):
+        FusionConfig(online_relinearise_dense_s=0.0)
+    with pytest.raises(InputError, match="initial_position_sigma_m.*or None"):
+        FusionConfig(initial_position_sigma_m=-5.0)
+    assert FusionConfig().initial_position_sigma_m is None  # the first fix's own error
     assert math.isfinite(FusionConfig().huber_k)
     assert isinstance(FrameObservation(0, np.eye(3), np.eye(3)).exposure_s, float)
 
@@ -553,6 +558,25 @@ def test_online_relinearisation_uses_only_past_data(flight):
     late = (full.online.t_ns - full.online.t_ns[0]) > 150 * NS
     assert np.sqrt(np.mean(_horizontal_error_m(log, full.online)[late] ** 2)) < \
         1.2 * np.sqrt(np.mean(_horizontal_error_m(log, off.online)[late] ** 2)) + 50.0
+
+
+@pytest.mark.parametrize("every_s, expected_s", [
+    (2.0, [*range(2, 121, 2), 240, 480, 960, 1920, 3840]),  # the default: every 2 s for 120 s, then doublings
+    (60.0, [60, 120, 240, 480, 960, 1920, 3840]),
+    (300.0, [300, 600, 1200, 2400, 4800]),  # past the dense phase: doublings from the first
+])
+def test_online_resolve_schedule(every_s, expected_s):
+    from starfusion.fusion.estimator import StarInertialEstimator
+
+    est = StarInertialEstimator.__new__(StarInertialEstimator)  # the schedule only needs the config
+    est.cfg = FusionConfig(online_relinearise_s=every_s)
+    est._next_relinearise_s = est.cfg.online_relinearise_s
+    ran = []
+    for elapsed_s in range(0, 5000):  # 1 s keyframes
+        if elapsed_s >= est._next_relinearise_s:
+            ran.append(elapsed_s)
+            est._next_relinearise_s = est._next_resolve_s(elapsed_s)
+    assert ran == expected_s
 
 
 def test_online_resolve_failure_is_a_warning_not_the_end(flight, monkeypatch):

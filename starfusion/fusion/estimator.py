@@ -191,7 +191,11 @@ class FusionConfig:
     baro_drift_m_rt_s: float = 0.1
     mount_sigma_deg: float = 0.3
     mount_rw_arcsec_rt_s: float = 0.05
-    initial_position_sigma_m: float = 30_000.0
+    # None: the raw first fix's own error, from the accelerometer's turn-on bias (with scale factor
+    # and misalignment at 1 g) and the mount's tilt (``_raw_fix_sigma_m``: tactical 35 km, consumer
+    # MEMS 81 km). It was 30 km for every grade, a third of a consumer fix's error: online NEES 4.6
+    # at the first fix of tuning seed 10
+    initial_position_sigma_m: float | None = None
     initial_velocity_sigma_m_s: float = 100.0
     huber_k: float = 2.0
     fix_gate_sigma: float = 8.0
@@ -204,12 +208,16 @@ class FusionConfig:
     # many seconds (measured slower than full iSAM2 here, so 0 = full iSAM2)
     fixed_lag_s: float = 0.0
     smoothing_passes: int = 2
-    # online: iSAM2 keeps each factor linearised where it was added (it relinearises only km-scale
-    # moves); from an unknown start those points are tens of km and mrad off. At this time after
-    # the start, and then at every doubling of it, the graph so far is solved again by Gauss-Newton
-    # (fix factors rebuilt at the estimate, only past data) and iSAM2 restarts from it. 0: never.
-    # Full iSAM2 only (fixed_lag_s = 0). Chosen on the tuning flights: docs/fusion.md "Online re-solve"
-    online_relinearise_s: float = 120.0
+    # online: iSAM2 keeps each factor linearised where it was added (its thresholds are 1000 on
+    # every tangent component: it relinearises only km-scale moves); from an unknown start the
+    # first seconds learn the gyro bias and move the attitude by degrees, and those points are
+    # tens of km and mrad off. So the graph so far is solved again by Gauss-Newton (fix factors
+    # rebuilt at the estimate, only past data) and iSAM2 restarts from it: every
+    # online_relinearise_s until online_relinearise_dense_s after the start, then at every
+    # doubling of that (240, 480, ... s). 0: never. Full iSAM2 only (fixed_lag_s = 0). Chosen on
+    # the tuning flights: docs/fusion.md "Online re-solve"
+    online_relinearise_s: float = 2.0
+    online_relinearise_dense_s: float = 120.0
     # the body rate in the fix's vehicle acceleration (w x v): "plates", from the solved frames
     # around the fix where they are sharper than the gyro (centred when smoothing, extrapolated
     # from the two before online); "gyro": the gyro over the exposure. docs/fusion.md
@@ -241,8 +249,12 @@ class FusionConfig:
             raise InputError(f"fix_rate {self.fix_rate!r}: pass one of {', '.join(FIX_RATES)}")
         if self.bias_model not in BIAS_MODELS:
             raise InputError(f"bias_model {self.bias_model!r}: pass one of {', '.join(BIAS_MODELS)}")
+        if self.initial_position_sigma_m is not None and not (
+                isinstance(self.initial_position_sigma_m, (int, float)) and 0 < self.initial_position_sigma_m < math.inf):
+            raise InputError(f"FusionConfig.initial_position_sigma_m={self.initial_position_sigma_m!r}: pass a positive "
+                             "number of metres, or None for the first fix's own error")
         for name in ("vehicle_accel_sigma_m_s2", "keyframe_interval_s", "gravity_sigma_m_s2", "baro_sigma_m",
-                     "initial_position_sigma_m", "initial_velocity_sigma_m_s", "huber_k", "transport_rate_baseline_s",
+                     "initial_velocity_sigma_m_s", "online_relinearise_dense_s", "huber_k", "transport_rate_baseline_s",
                      "speed_change_floor_m_s2"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -807,9 +819,8 @@ class StarInertialEstimator:
         if g_mag < 1.0:
             return False
         # The raw fix is off by the turn-on bias and the mount error (1 mg ~ 6 km, 0.1 deg ~ 11 km).
-        # A prior as wide as a consumer IMU's 10 mg (~70 km) was measured to make the online
-        # estimate diverge (linearisation far from the truth), so it stays at 30 km.
-        s = self.cfg.initial_position_sigma_m
+        # A prior this wide made the online estimate diverge until the re-solve ran every 2 s at the start
+        s = self._raw_fix_sigma_m() if self.cfg.initial_position_sigma_m is None else self.cfg.initial_position_sigma_m
         v0, sv = np.zeros(3), self.cfg.initial_velocity_sigma_m_s
         if known is not None:
             p, s = np.asarray(known.position_ecef_m, dtype=np.float64), known.position_sigma_m
@@ -860,6 +871,13 @@ class StarInertialEstimator:
         self._update(graph, values, stamps)
         self._last_state_cov = self._state_cov(0)
         return True
+
+    def _raw_fix_sigma_m(self) -> float:
+        """Per horizontal axis, the error of a fix with the raw accelerometer's vertical: its turn-on bias
+        (with scale factor and misalignment at 1 g) and the camera mount's tilt, both unknown at the start."""
+        g = earth.STANDARD_GRAVITY_M_S2
+        return EARTH_RADIUS_M / g * math.hypot(self.noise.accel_turn_on_sigma_m_s2,
+                                               g * math.radians(self.cfg.mount_sigma_deg))
 
     def _add_frame_factors(self, k: int, obs: FrameObservation, graph, values, gate: bool) -> bool:
         """The frame's attitude and fix factors; False if its plate attitude was refused (a false match?)."""
@@ -1030,9 +1048,10 @@ class StarInertialEstimator:
         self._add_baro(k, t_ns, graph)
         # a failure here (RuntimeError from GTSAM) is handled by run_fusion: rollback, warning, estimate kept
         self._update(graph, values, stamps)
-        if self._next_relinearise_s > 0 and self.smoother is None and (t_ns - self.t[0]) / NS >= self._next_relinearise_s:
+        elapsed_s = (t_ns - self.t[0]) / NS
+        if self._next_relinearise_s > 0 and self.smoother is None and elapsed_s >= self._next_relinearise_s:
             self._relinearise_online()
-            self._next_relinearise_s *= 2.0
+            self._next_relinearise_s = self._next_resolve_s(elapsed_s)
         pose, v, bias, Mh, cov, cov_p = self._estimate(k)
         if not (np.all(np.isfinite(np.asarray(pose.translation()))) and np.all(np.isfinite(cov_p))):
             raise InputError("non-finite estimate")
@@ -1050,6 +1069,16 @@ class StarInertialEstimator:
         self.current = dict(pose=pose, v=v, bias=bias, M=Mh, z=z, c=c)
         self.online_rows.append((t_ns, np.asarray(pose.translation()), v, pose.rotation().matrix(), bias.accelerometer(),
                                  bias.gyroscope(), cov_p, obs is not None, Mh, z, c))
+
+    def _next_resolve_s(self, elapsed_s: float) -> float:
+        """When the online re-solve runs next (s after the start): every online_relinearise_s until
+        online_relinearise_dense_s, then at each doubling of it."""
+        every, dense = self.cfg.online_relinearise_s, self.cfg.online_relinearise_dense_s
+        if elapsed_s + every < dense:
+            return elapsed_s + every
+        if elapsed_s < dense:
+            return dense
+        return max(self._next_relinearise_s, dense) * 2.0
 
     def _relinearise_online(self) -> None:
         """Gauss-Newton over the graph so far from the online estimate, then iSAM2 restarted there.
