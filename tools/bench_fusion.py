@@ -163,6 +163,14 @@ def scenario_30min(tmp, grade, seed, minutes, args):
     est_rt = minutes * 60.0 / max(res.timing_s["estimate_s"], 1e-9)
     print(f"  online estimator {res.timing_s['estimate_s']:.1f} s for {minutes * 60:.0f} s of flight = "
           f"{est_rt:.0f}x real time (aim >= 20x); batch smoothing {res.timing_s['smooth_s']:.1f} s; wall {wall:.0f} s")
+    # the previous start (a 30 km prior, the first online re-solve at 120 s) in the same run: its
+    # online accuracy and speed beside today's (docs/fusion.md "The first two minutes")
+    prev = fuse(log, stamps, obs, FusionConfig(imu_grade=grade, online_relinearise_s=120.0,
+                                               initial_position_sigma_m=30e3), smooth=False)
+    report_fusion("previous start (30 km, 120 s)", log, prev)
+    print(f"  online speed {est_rt:.0f}x real time; with the previous start "
+          f"{minutes * 60.0 / max(prev.timing_s['estimate_s'], 1e-9):.0f}x ({prev.online_relinearisations} re-solves "
+          f"against {res.online_relinearisations})")
     tf, pf = single_frame_fixes(log, stamps, obs)
     hz, _, _ = horizontal_errors(log, tf, pf)
     print(f"  {'single-frame fixes (accel vertical)':34s} {'baseline':9s} horizontal RMS {rms(hz):8.0f} m  median {np.median(hz):7.0f}")
