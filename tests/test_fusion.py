@@ -560,6 +560,27 @@ def test_online_relinearisation_uses_only_past_data(flight):
         1.2 * np.sqrt(np.mean(_horizontal_error_m(log, off.online)[late] ** 2)) + 50.0
 
 
+def test_online_estimate_is_the_batch_over_the_data_so_far(flight):
+    """The causal floor (tools/bench_fusion.py --only-floor): at a time in the first two minutes the
+    online state is where the batch smoother over the data up to that time puts it, well inside
+    the batch's own sigma; online cannot know more than that batch, so this is its best."""
+    log, t, obs = flight
+    online = _run(log, t, obs, smooth=False).online
+    for s in (40, 100):
+        # the data up to frame s: the IMU to the first sample at or after it
+        n_imu = int(np.searchsorted(log.imu.t_ns, t[s])) + 1
+        imu = ImuStream(log.imu.t_ns[:n_imu], log.imu.accel_body_m_s2[:n_imu], log.imu.gyro_body_rad_s[:n_imu])
+        batch = _run(log, t[:s + 1], obs[:s + 1], imu=imu).smoothed
+        assert batch.t_ns[-1] == t[s]
+        j = int(np.searchsorted(online.t_ns, t[s]))
+        lat, lon, _ = earth.geodetic_from_ecef(batch.position_ecef_m[-1])
+        E = earth.ecef_R_enu(float(lat), float(lon))
+        d_en = (E.T @ (online.position_ecef_m[j] - batch.position_ecef_m[-1]))[:2]
+        cov_en = (E.T @ batch.cov_position_ecef_m2[-1] @ E)[:2, :2]
+        print(s, np.hypot(*d_en), np.sqrt(np.trace(cov_en)))
+        assert float(d_en @ np.linalg.solve(cov_en, d_en)) < 0.02**2  # within 2 % of its sigma (measured 0.5 %)
+
+
 @pytest.mark.parametrize("every_s, expected_s", [
     (2.0, [*range(2, 121, 2), 240, 480, 960, 1920, 3840]),  # the default: every 2 s for 120 s, then doublings
     (60.0, [60, 120, 240, 480, 960, 1920, 3840]),

@@ -4,6 +4,7 @@
     .venv/bin/python tools/bench_fusion.py --quick    # 10-minute flights only (~2 min)
     --only-short / --only-long / --only-rendered      # the 30-min flights (calm and turbulent) / 2 h, 1 h and cloud gap / rendered frames
     --only-consistency                                # the NEES pooled over 5 flights per IMU grade (seeds 2111-2115)
+    --only-floor                                      # online vs the batch over the data up to each time (~8 min)
 
 Flights are simulated with seeds not used while tuning (tuning: 101, 104, 8, 31).
 Long flights use modelled plate solutions (starfusion.fusion.plate_model):
@@ -296,6 +297,50 @@ def online_floor(log, t_fix_ns, fix_err_m, duration_s, turn_deg=30.0):
     return floor
 
 
+def causal_floor(tmp, grade, seed, minutes, args):
+    """The online estimate beside the batch smoother run on the data up to each time (the best any
+    online estimator with these models can do there: it is the smoothed estimate of the newest state).
+
+    The online estimate is compared with it at the same times; both RMS figures weight each time by
+    the interval it stands for (dense in the first two minutes, where the error is largest)."""
+    from starfusion.flightlog.types import ImuStream
+
+    print(f"\n== causal floor: online vs batch over the data up to t, {minutes}-minute flight, {grade} IMU "
+          f"(seed {seed}, unknown start) ==")
+    log = simulate(tmp, f"fw_{grade}_{seed}", duration_s=minutes * 60.0, imu_grade=grade, seed=seed)
+    stamps, obs = observations(log, np.random.default_rng(seed))
+    cfg = FusionConfig(imu_grade=grade)
+    on = fuse(log, stamps, obs, cfg, smooth=False).online
+    hz_on, _, nees_on = horizontal_errors(log, on.t_ns, on.position_ecef_m, on.cov_position_ecef_m2)
+    t0, T = int(log.imu.t_ns[0]), minutes * 60.0
+    times = [s for s in list(range(10, 121, 10)) + [180, 300, 450, 600, 900, 1200, 1500, 1800] if s <= T]
+    rows = []
+    for s in times:
+        # the data up to the frame nearest t0 + s: the IMU to the first sample at or after it, so the
+        # batch's newest state is that frame's, as online
+        k = min(int(np.searchsorted(stamps, t0 + int(s * NS))), len(stamps) - 1)
+        n_imu = min(int(np.searchsorted(log.imu.t_ns, stamps[k])) + 1, len(log.imu))
+        imu = ImuStream(log.imu.t_ns[:n_imu], log.imu.accel_body_m_s2[:n_imu], log.imu.gyro_body_rad_s[:n_imu],
+                        log.imu.frame_id)
+        part = obs[:k + 1]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            sm = run_fusion(imu, stamps[:k + 1], lambda i, up: part[i], NOMINAL_BODY_R_CAM, cfg,
+                            baro=baro_heights(log)).smoothed
+        hz, _, nees = horizontal_errors(log, sm.t_ns[-1:], sm.position_ecef_m[-1:], sm.cov_position_ecef_m2[-1:])
+        j = int(np.argmin(np.abs(on.t_ns - sm.t_ns[-1])))
+        rows.append((s, hz[0], nees[0], hz_on[j], nees_on[j]))
+        print(f"  t = {s:5.0f} s  batch over [0, t] {hz[0]:8.0f} m (NEES {nees[0]:6.2f}) | online {hz_on[j]:8.0f} m "
+              f"(NEES {nees_on[j]:6.2f})", flush=True)
+    r = np.array(rows)
+    edges = np.concatenate(([0.0], (r[1:, 0] + r[:-1, 0]) / 2, [T]))
+    w = np.diff(edges) / T
+    floor, online = math.sqrt(np.sum(w * r[:, 1] ** 2)), math.sqrt(np.sum(w * r[:, 3] ** 2))
+    print(f"  over the flight (each time weighted by its interval): batch over [0, t] {floor:.0f} m, online {online:.0f} m "
+          f"(ratio {online / floor:.2f}); online RMS over every state {rms(hz_on):.0f} m (issue 5: online 200 m, tactical)")
+    return floor, online
+
+
 def bias_report(log, res):
     tr = log.truth
     traj = res.smoothed
@@ -470,6 +515,8 @@ def main(argv=None) -> int:
     ap.add_argument("--only-long", action="store_true", help="only the 2-hour and cloud-gap flights")
     ap.add_argument("--only-short", action="store_true", help="only the 30-minute flights")
     ap.add_argument("--only-consistency", action="store_true", help="only the NEES over several flights")
+    ap.add_argument("--only-floor", action="store_true",
+                    help="only the causal floor: online vs the batch over the data up to each time")
     ap.add_argument("--consistency-flights", type=int, default=5, help="flights per IMU grade for the pooled NEES")
     args = ap.parse_args(argv)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -477,7 +524,8 @@ def main(argv=None) -> int:
         tmp = Path(d)
         minutes = 10 if args.quick else 30
         only = {"short": args.only_short or args.only_consumer, "long": args.only_long,
-                "rendered": args.only_rendered, "consistency": args.only_consistency}
+                "rendered": args.only_rendered, "consistency": args.only_consistency,
+                "floor": args.only_floor}
         chosen = {name for name, on in only.items() if on} or set(only)
         if "short" in chosen:
             if not args.only_consumer:
@@ -485,6 +533,9 @@ def main(argv=None) -> int:
             scenario_30min(tmp, "consumer_mems", 2102, minutes, args)
             if not args.only_consumer:
                 scenario_turbulence(tmp, 2107, args)
+        if "floor" in chosen:
+            causal_floor(tmp, "tactical", 2101, minutes, args)
+            causal_floor(tmp, "consumer_mems", 2102, minutes, args)
         if "consistency" in chosen:
             scenario_consistency(tmp, list(range(2111, 2111 + args.consistency_flights)), args)
         if "long" in chosen and not args.quick:

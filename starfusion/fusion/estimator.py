@@ -189,12 +189,15 @@ class FusionConfig:
     baro_sigma_m: float = 1.0
     baro_offset_sigma_m: float = 100.0
     baro_drift_m_rt_s: float = 0.1
-    mount_sigma_deg: float = 0.3
+    # the camera-to-IMU mount's 1-sigma per axis before calibration: DESIGN.md's 0.1 deg (it was
+    # 0.3 deg, three times the spec: the online sigma before the first turn was 35 km tactical
+    # for a 12 km error, NEES 0.2-0.7 in the first 120 s of the tuning flights; now 0.8-2.3)
+    mount_sigma_deg: float = 0.1
     mount_rw_arcsec_rt_s: float = 0.05
     # None: the raw first fix's own error, from the accelerometer's turn-on bias (with scale factor
-    # and misalignment at 1 g) and the mount's tilt (``_raw_fix_sigma_m``: tactical 35 km, consumer
-    # MEMS 81 km). It was 30 km for every grade, a third of a consumer fix's error: online NEES 4.6
-    # at the first fix of tuning seed 10
+    # and misalignment at 1 g) and the mount's tilt (``_raw_fix_sigma_m``: tactical 15 km, consumer
+    # MEMS 75 km; 35 and 81 km with the 0.3 deg mount). It was 30 km for every grade, a third of a
+    # consumer fix's error: online NEES 4.6 at the first fix of tuning seed 10
     initial_position_sigma_m: float | None = None
     initial_velocity_sigma_m_s: float = 100.0
     huber_k: float = 2.0
@@ -1130,7 +1133,7 @@ class StarInertialEstimator:
         cov[:3, :3] = Rbc @ (sf.cov_rad2 + floor) @ Rbc.T
         # The camera rotation reaches the body through the mount estimate: a mount error dm turns
         # the body rotation by Rbc (I - D) dm (D: the camera's rotation between the frames), e.g.
-        # 0.3 deg x 12 deg of turn = 200". Its uncertainty goes into the factor, else a fast-turning
+        # 0.1 deg x 12 deg of turn = 75". Its uncertainty goes into the factor, else a fast-turning
         # vehicle's flow drags the mount (measured on the demo's drone: 40 km instead of 7).
         D = sf.prev_R_cur
         A = rel.T @ (Ri.T @ earth_turn @ Ri) @ Rbc @ (np.eye(3) - D)
