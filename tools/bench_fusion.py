@@ -1,6 +1,6 @@
 """Fusion benchmark: star-inertial GTSAM estimates of simulated flights against their truth.
 
-    .venv/bin/python tools/bench_fusion.py --ablation # all scenarios (~30 min, one core)
+    .venv/bin/python tools/bench_fusion.py --ablation # all scenarios (~50 min, one core)
     .venv/bin/python tools/bench_fusion.py --quick    # 10-minute flights only (~2 min)
     --only-short / --only-long / --only-rendered      # the 30-min flights (calm and turbulent) / 2 h, 1 h and cloud gap / rendered frames
     --only-consistency                                # the NEES pooled over 5 flights per IMU grade (seeds 2111-2115)
