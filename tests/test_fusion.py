@@ -560,12 +560,12 @@ def test_online_relinearisation_uses_only_past_data(flight):
         1.2 * np.sqrt(np.mean(_horizontal_error_m(log, off.online)[late] ** 2)) + 50.0
 
 
-def test_online_estimate_is_the_batch_over_the_data_so_far(flight):
+def test_online_estimate_is_the_batch_over_the_data_so_far(flight, clean):
     """The causal floor (tools/bench_fusion.py --only-floor): at a time in the first two minutes the
     online state is where the batch smoother over the data up to that time puts it, well inside
     the batch's own sigma; online cannot know more than that batch, so this is its best."""
     log, t, obs = flight
-    online = _run(log, t, obs, smooth=False).online
+    online = clean.online  # the default configuration's online estimate of the whole flight
     for s in (40, 100):
         # the data up to frame s: the IMU to the first sample at or after it
         n_imu = int(np.searchsorted(log.imu.t_ns, t[s])) + 1
