@@ -577,7 +577,6 @@ def test_online_estimate_is_the_batch_over_the_data_so_far(flight, clean):
         E = earth.ecef_R_enu(float(lat), float(lon))
         d_en = (E.T @ (online.position_ecef_m[j] - batch.position_ecef_m[-1]))[:2]
         cov_en = (E.T @ batch.cov_position_ecef_m2[-1] @ E)[:2, :2]
-        print(s, np.hypot(*d_en), np.sqrt(np.trace(cov_en)))
         assert float(d_en @ np.linalg.solve(cov_en, d_en)) < 0.02**2  # within 2 % of its sigma (measured 0.5 %)
 
 
