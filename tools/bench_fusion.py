@@ -297,7 +297,7 @@ def online_floor(log, t_fix_ns, fix_err_m, duration_s, turn_deg=30.0):
     return floor
 
 
-def causal_floor(tmp, grade, seed, minutes, args):
+def causal_floor(tmp, grade, seed, minutes):
     """The online estimate beside the batch smoother run on the data up to each time (the best any
     online estimator with these models can do there: it is the smoothed estimate of the newest state).
 
@@ -313,6 +313,7 @@ def causal_floor(tmp, grade, seed, minutes, args):
     on = fuse(log, stamps, obs, cfg, smooth=False).online
     hz_on, _, nees_on = horizontal_errors(log, on.t_ns, on.position_ecef_m, on.cov_position_ecef_m2)
     t0, T = int(log.imu.t_ns[0]), minutes * 60.0
+    baro = baro_heights(log)
     times = [s for s in list(range(10, 121, 10)) + [180, 300, 450, 600, 900, 1200, 1500, 1800] if s <= T]
     rows = []
     for s in times:
@@ -325,8 +326,7 @@ def causal_floor(tmp, grade, seed, minutes, args):
         part = obs[:k + 1]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            sm = run_fusion(imu, stamps[:k + 1], lambda i, up: part[i], NOMINAL_BODY_R_CAM, cfg,
-                            baro=baro_heights(log)).smoothed
+            sm = run_fusion(imu, stamps[:k + 1], lambda i, up: part[i], NOMINAL_BODY_R_CAM, cfg, baro=baro).smoothed
         hz, _, nees = horizontal_errors(log, sm.t_ns[-1:], sm.position_ecef_m[-1:], sm.cov_position_ecef_m2[-1:])
         j = int(np.argmin(np.abs(on.t_ns - sm.t_ns[-1])))
         rows.append((s, hz[0], nees[0], hz_on[j], nees_on[j]))
@@ -534,8 +534,8 @@ def main(argv=None) -> int:
             if not args.only_consumer:
                 scenario_turbulence(tmp, 2107, args)
         if "floor" in chosen:
-            causal_floor(tmp, "tactical", 2101, minutes, args)
-            causal_floor(tmp, "consumer_mems", 2102, minutes, args)
+            causal_floor(tmp, "tactical", 2101, minutes)
+            causal_floor(tmp, "consumer_mems", 2102, minutes)
         if "consistency" in chosen:
             scenario_consistency(tmp, list(range(2111, 2111 + args.consistency_flights)), args)
         if "long" in chosen and not args.quick:
