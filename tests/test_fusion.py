@@ -291,6 +291,8 @@ def test_config_validation():
         FusionConfig(online_relinearise_s=-1.0)
     with pytest.raises(InputError, match="online_relinearise_dense_s.*positive"):
         FusionConfig(online_relinearise_dense_s=0.0)
+    with pytest.raises(InputError, match="mount_sigma_deg.*positive"):
+        FusionConfig(mount_sigma_deg=float("nan"))  # it sets the start prior (_raw_fix_sigma_m) too
     with pytest.raises(InputError, match="initial_position_sigma_m.*or None"):
         FusionConfig(initial_position_sigma_m=-5.0)
     assert FusionConfig().initial_position_sigma_m is None  # the first fix's own error

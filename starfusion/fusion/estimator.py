@@ -257,8 +257,8 @@ class FusionConfig:
             raise InputError(f"FusionConfig.initial_position_sigma_m={self.initial_position_sigma_m!r}: pass a positive "
                              "number of metres, or None for the first fix's own error")
         for name in ("vehicle_accel_sigma_m_s2", "keyframe_interval_s", "gravity_sigma_m_s2", "baro_sigma_m",
-                     "initial_velocity_sigma_m_s", "online_relinearise_dense_s", "huber_k", "transport_rate_baseline_s",
-                     "speed_change_floor_m_s2"):
+                     "mount_sigma_deg", "initial_velocity_sigma_m_s", "online_relinearise_dense_s", "huber_k",
+                     "transport_rate_baseline_s", "speed_change_floor_m_s2"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise InputError(f"FusionConfig.{name}={v!r}: pass a positive number")
