@@ -438,6 +438,10 @@ def _fusion_args(p) -> None:
     p.add_argument("--bias-model", choices=("random_walk", "gauss_markov"), default="random_walk",
                    help="IMU bias in-run: random walk (default), or Gauss-Markov about an estimated turn-on bias "
                         "(measured better for consumer MEMS, worse for tactical: docs/fusion.md)")
+    p.add_argument("--manoeuvre-bias-walk", choices=("auto", "online", "both", "off"), default="auto",
+                   help="widen the accelerometer bias walk where the specific force changes (its scale factor "
+                        "steps the bias): online, both (the smoother too: more accurate, underconfident), off; "
+                        "auto (default): online for consumer MEMS, off for tactical and better (docs/fusion.md)")
     p.add_argument("--start-from-gnss", action="store_true",
                    help="start from /gps/fix at the first frame (GNSS lost after that); default: unknown start")
     p.add_argument("--gyro-calibration", choices=("auto", "on", "off"), default="auto",
@@ -458,7 +462,7 @@ def _fusion_config(args, **kw):
                         estimate_vehicle_accel=args.estimate_vehicle_accel,
                         keyframe_interval_s=args.keyframe_interval_s, bias_model=args.bias_model,
                         gyro_calibration=args.gyro_calibration, use_star_flow=args.star_flow,
-                        use_star_trails=args.star_trails, **kw)
+                        use_star_trails=args.star_trails, manoeuvre_bias_walk=args.manoeuvre_bias_walk, **kw)
 
 
 def _run_fusion_cmd(args, *, smooth: bool, estimators: tuple[str, ...], **kw) -> int:

@@ -293,6 +293,10 @@ def test_config_validation():
         FusionConfig(online_relinearise_dense_s=0.0)
     with pytest.raises(InputError, match="mount_sigma_deg.*positive"):
         FusionConfig(mount_sigma_deg=float("nan"))  # it sets the start prior (_raw_fix_sigma_m) too
+    with pytest.raises(InputError, match="manoeuvre_bias_walk.*auto, online, both, off"):
+        FusionConfig(manoeuvre_bias_walk=True)
+    assert FusionConfig(imu_grade="consumer_mems").bias_walk_in_manoeuvres == "online"
+    assert FusionConfig().bias_walk_in_manoeuvres == "off"  # tactical: 300 ppm
     with pytest.raises(InputError, match="initial_position_sigma_m.*or None"):
         FusionConfig(initial_position_sigma_m=-5.0)
     assert FusionConfig().initial_position_sigma_m is None  # the first fix's own error
@@ -482,6 +486,30 @@ def test_consumer_velocity_from_an_unknown_start_is_not_overconfident(tmp_path):
     assert max(ratios) < 4.0, ratios
 
 
+def test_consumer_online_stays_consistent_after_the_climb_levels_off(tmp_path):
+    """Consumer MEMS (0.5 % accelerometer scale factor), online from an unknown start.
+
+    Seed 50 levels off at ~160 s and speeds up: the forward specific force loses ~1.2 m/s^2
+    (the climb's pitch) and the effective bias s f steps by ~6 mg and stays there, which the
+    datasheet bias walk does not allow (``manoeuvre_bias_step_var``). Measured mean NEES over
+    160-240 s: 3.5 with the online walk, 7.5 without it (``manoeuvre_bias_walk="off"``).
+    """
+    log, t, obs = _flight(tmp_path / "level_off.mcap", 50, imu_grade="consumer_mems")
+    res = _run(log, t, obs, cfg=FusionConfig(imu_grade="consumer_mems"), smooth=False)
+    traj = res.online
+    tr = log.truth
+    i = np.clip(np.searchsorted(tr.t_ns, traj.t_ns), 0, len(tr.t_ns) - 1)
+    lat, lon, _ = earth.geodetic_from_ecef(traj.position_ecef_m)
+    lat_t, lon_t, _ = earth.geodetic_from_ecef(tr.position_ecef_m[i])
+    n, e = earth.north_east_error_m(lat_t, lon_t, lat, lon)
+    nees = []
+    for k in np.flatnonzero((traj.t_ns - log.imu.t_ns[0]) / NS >= 160.0):
+        E = earth.ecef_R_enu(float(lat[k]), float(lon[k]))[:, :2]
+        d = np.array([e[k], n[k]])
+        nees.append(float(d @ np.linalg.solve(E.T @ traj.cov_position_ecef_m2[k] @ E, d)))
+    assert len(nees) > 60 and np.mean(nees) < 5.0, np.mean(nees)
+
+
 def test_smoothing_takes_a_speed_change_out_of_the_fix(tmp_path):
     """A change of speed (thrust) is along-track acceleration the fix's turn correction misses.
 
@@ -572,7 +600,7 @@ def test_online_estimate_is_the_batch_over_the_data_so_far(flight, clean):
         # the data up to frame s: the IMU to the first sample at or after it
         n_imu = int(np.searchsorted(log.imu.t_ns, t[s])) + 1
         imu = ImuStream(log.imu.t_ns[:n_imu], log.imu.accel_body_m_s2[:n_imu], log.imu.gyro_body_rad_s[:n_imu])
-        batch = _run(log, t[:s + 1], obs[:s + 1], imu=imu).smoothed
+        batch = _run(log, t[:s + 1], obs[:s + 1], imu=imu).smoothed  # tactical: no manoeuvre walk online either
         assert batch.t_ns[-1] == t[s]
         j = int(np.searchsorted(online.t_ns, t[s]))
         lat, lon, _ = earth.geodetic_from_ecef(batch.position_ecef_m[-1])

@@ -44,11 +44,12 @@ def test_run_online_with_fixed_lag_and_gnss_start(rendered, capsys):
     out = d / "online.mcap"
     assert main(["run", str(path), "-o", str(out), "--fixed-lag-s", "10", "--start-from-gnss",
                  "--bias-model", "gauss_markov", "--gyro-calibration", "on", "--vehicle-accel-sigma", "0.01",
-                 "--no-estimate-vehicle-accel", "--no-star-flow", "--no-star-trails"]) == 0
+                 "--no-estimate-vehicle-accel", "--no-star-flow", "--no-star-trails", "--manoeuvre-bias-walk", "off"]) == 0
     log = read_flight_log(out)
     assert set(log.trajectories) == {"online"}
     cfg = json.loads(log.metadata["starfusion"]["starfusion_fusion"])
     assert cfg["config.use_star_flow"] == "False" and cfg["config.use_star_trails"] == "False"
+    assert cfg["config.manoeuvre_bias_walk"] == "off"
     assert not any(k.startswith("vehicle_accel") for k in log.metadata["starfusion_fusion.result"])
     # the in-flight gyro calibration is reported (s_x..m_yz and their sigmas, ppm)
     assert len(log.metadata["starfusion_fusion.result"]["gyro_scale_sigma_ppm"].split(",")) == 6

@@ -253,3 +253,44 @@ def test_bias_models_from_the_grade():
     # the random-walk model widens its walk for the 0.5 % scale factor; the GM model only per tilting axis
     assert gm.accel_bias_rw_m_s2_rt_s < rw.accel_bias_rw_m_s2_rt_s
     assert gm.accel_bias_rw_axis_m_s2_rt_s[2] > gm.accel_bias_rw_axis_m_s2_rt_s[0] > 0.0
+
+
+def test_manoeuvre_bias_step_adds_up_to_the_scale_factor_step():
+    """A climb levelling off over 10 intervals takes 1.2 m/s^2 off the forward specific force: the
+    scale factor's effective-bias step is s x 1.2 m/s^2, and the walk's shares must add up to it
+    (one step of s^2 df^2 per interval adds up to a tenth of it), and as much again on the way back."""
+    from starfusion.fusion.preintegration import MANOEUVRE_DEADBAND_M_S2, _interval_params, manoeuvre_bias_step_var
+
+    noise = ImuNoise.from_grade("consumer_mems")
+    s = noise.accel_scale_factor
+    ref = np.array([1.2, 0.0, -9.8])
+    ramp = [ref - np.array([1.2 * i / 10, 0.0, 0.0]) for i in range(11)]
+
+    def walk(fs):
+        total, prev = np.zeros(3), fs[0]
+        for f in fs[1:]:
+            var, prev = manoeuvre_bias_step_var(noise, prev, f, ref)
+            total += var
+        return total
+
+    out = walk(ramp)
+    assert out[0] == pytest.approx((s * 1.2) ** 2, rel=1e-9)
+    assert out[1] == 0.0 and out[2] == 0.0
+    assert walk(ramp[::-1])[0] == pytest.approx((s * 1.2) ** 2, rel=1e-9)
+    # a slow ramp (0.01 m/s^2 per interval, under the deadband) adds up to the same, but for
+    # what is left under the deadband at its end
+    slow = [ref - np.array([1.2 * i / 120, 0.0, 0.0]) for i in range(121)]
+    assert (s * (1.2 - MANOEUVRE_DEADBAND_M_S2)) ** 2 <= walk(slow)[0] <= (s * 1.2) ** 2
+    # the interval means' noise in steady flight away from the reference: nothing
+    rng = np.random.default_rng(0)
+    level = [ref - [1.2, 0.0, 0.0] + rng.normal(0.0, 0.002, 3) for _ in range(600)]
+    assert np.all(walk(level) == 0.0)
+    # crossing the reference: never less than the step itself
+    cross, _ = manoeuvre_bias_step_var(noise, ref + [0.5, 0, 0], ref - [0.5, 0, 0], ref)
+    assert cross[0] == pytest.approx((s * 1.0) ** 2)
+    # the interval's bias walk carries it; steady flight keeps the datasheet walk
+    base = _imu_params(noise)
+    p = _interval_params(noise, base, 0.0, 0.0, out / 10, 1.0)
+    walk = np.diag(base.getBiasAccCovariance())
+    assert np.diag(p.getBiasAccCovariance())[0] == pytest.approx(walk[0] + out[0] / 10)
+    assert _interval_params(noise, base, 0.0, 0.0, np.zeros(3), 1.0) is base

@@ -21,6 +21,7 @@ from the true initial state (its best case).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import sys
@@ -186,6 +187,11 @@ def scenario_30min(tmp, grade, seed, minutes, args):
     # the fixes' noise as configured (smooth cruise) instead of estimated from their residuals
     r = fuse(log, stamps, obs, FusionConfig(imu_grade=grade, estimate_vehicle_accel=False))
     report_fusion("vehicle accel fixed (not estimated)", log, r)
+    # the bias walk's widening for the accelerometer's scale factor in manoeuvres ("auto": online
+    # only for consumer MEMS, off for tactical): the other settings (docs/fusion.md)
+    for walk in [w for w in ("off", "online", "both") if w != FusionConfig(imu_grade=grade).bias_walk_in_manoeuvres]:
+        r = fuse(log, stamps, obs, FusionConfig(imu_grade=grade, manoeuvre_bias_walk=walk), smooth=walk == "both")
+        report_fusion(f"manoeuvre bias walk {walk}", log, r)
     if grade == "consumer_mems" or args.ablation:
         # the in-run bias as a Gauss-Markov process about an estimated turn-on bias (bounded) instead of
         # a random walk (unbounded): docs/fusion.md
@@ -326,7 +332,10 @@ def causal_floor(tmp, grade, seed, minutes):
         part = obs[:k + 1]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            sm = run_fusion(imu, stamps[:k + 1], lambda i, up: part[i], NOMINAL_BODY_R_CAM, cfg, baro=baro).smoothed
+            # the batch with the online estimate's model (its bias walk for manoeuvres, if any, kept)
+            walk = "both" if cfg.bias_walk_in_manoeuvres != "off" else "off"
+            sm = run_fusion(imu, stamps[:k + 1], lambda i, up: part[i], NOMINAL_BODY_R_CAM,
+                            dataclasses.replace(cfg, manoeuvre_bias_walk=walk), baro=baro).smoothed
         hz, _, nees = horizontal_errors(log, sm.t_ns[-1:], sm.position_ecef_m[-1:], sm.cov_position_ecef_m2[-1:])
         j = int(np.argmin(np.abs(on.t_ns - sm.t_ns[-1])))
         rows.append((s, hz[0], nees[0], hz_on[j], nees_on[j]))

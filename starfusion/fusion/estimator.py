@@ -60,6 +60,7 @@ from starfusion.fusion.preintegration import (  # noqa: F401 (re-exported)
     _imu_params,
     _ImuCursor,
     _interval_params,
+    manoeuvre_bias_step_var,
     gauss_markov_pull_scale,
     keyframe_times,
     predict_state,
@@ -73,7 +74,9 @@ COUPLINGS = ("tight", "loose")
 BIAS_MODELS = ("random_walk", "gauss_markov")
 GYRO_CALIBRATION = ("auto", "on", "off")
 FIX_RATES = ("plates", "gyro")
+MANOEUVRE_BIAS_WALKS = ("auto", "online", "both", "off")
 AUTO_GYRO_CALIBRATION_PPM = 1000.0  # "auto" calibrates gyros with a scale factor of this or more
+AUTO_MANOEUVRE_WALK_PPM = 1000.0  # "auto" widens the bias walk for accelerometers with a scale factor of this or more
 # the turn-on bias C's walk, per sqrt(correlation time), in GM sigmas: a chain for O(1) updates;
 # 1e-3 (constant in effect) was measured to make the online estimate diverge from an unknown start
 # (whitened Jacobians ~1e8 against a 30 km position prior)
@@ -234,6 +237,25 @@ class FusionConfig:
     # smoothed, 112 m at 0.05, 174 m off)
     fix_speed_changes: bool = True
     speed_change_floor_m_s2: float = 0.05
+    # the accelerometer's scale factor makes its effective bias step when the specific force
+    # changes (a climb levelling off, a speed change) and stay stepped: the bias walk widens by
+    # it (``preintegration.manoeuvre_bias_step_var``). "online": in the online estimate only,
+    # the smoother keeps the datasheet walk; "both": the smoother too; "off": neither; "auto":
+    # "online" for accelerometers whose scale factor is 0.1 % or more (consumer MEMS: online
+    # pooled NEES 2.37 -> 1.26 on the tuning flights), else "off" (tactical: 1.37 -> 1.11, further
+    # from 2, and no more accurate). A walk cannot say the step comes back with the same scale
+    # factor: in the smoother it was more accurate but underconfident on the tuning flights
+    # (docs/fusion.md "The accelerometer's scale factor in manoeuvres")
+    manoeuvre_bias_walk: str = "auto"
+
+    @property
+    def bias_walk_in_manoeuvres(self) -> str:
+        """``manoeuvre_bias_walk`` with "auto" resolved: "online", "both" or "off"."""
+        if self.manoeuvre_bias_walk != "auto":
+            return self.manoeuvre_bias_walk
+        from starfusion.sim.imu import imu_grade
+
+        return "online" if imu_grade(self.imu_grade).accel_scale_factor_ppm >= AUTO_MANOEUVRE_WALK_PPM else "off"
 
     @property
     def calibrates_gyro(self) -> bool:
@@ -250,6 +272,8 @@ class FusionConfig:
             raise InputError(f"gyro_calibration {self.gyro_calibration!r}: pass one of {', '.join(GYRO_CALIBRATION)}")
         if self.fix_rate not in FIX_RATES:
             raise InputError(f"fix_rate {self.fix_rate!r}: pass one of {', '.join(FIX_RATES)}")
+        if self.manoeuvre_bias_walk not in MANOEUVRE_BIAS_WALKS:
+            raise InputError(f"manoeuvre_bias_walk {self.manoeuvre_bias_walk!r}: pass one of {', '.join(MANOEUVRE_BIAS_WALKS)}")
         if self.bias_model not in BIAS_MODELS:
             raise InputError(f"bias_model {self.bias_model!r}: pass one of {', '.join(BIAS_MODELS)}")
         if self.initial_position_sigma_m is not None and not (
@@ -390,6 +414,11 @@ class StarInertialEstimator:
         self.flows_used = 0
         self.trail_biases: list[tuple[int, np.ndarray, np.ndarray]] = []  # (t_ns, gyro bias, 3x3 cov): what each said
         self.imu_factor_index: dict[int, int] = {}  # keyframe k -> index of the IMU factor (k-1, k) in self.graph
+        # the mean specific force of the first interval and the last one accounted for (``_manoeuvre_bias_step``),
+        # and each interval's bias-step variance (reused when the IMU factors are reintegrated)
+        self._f_ref_body: np.ndarray | None = None
+        self._f_prev_body: np.ndarray | None = None
+        self._bias_step_var: dict[int, np.ndarray] = {}
         self.gyro_cal = self._gyro_calibrator(imu) if config.calibrates_gyro else None
 
     # -- helpers ---------------------------------------------------------------------
@@ -993,7 +1022,9 @@ class StarInertialEstimator:
             return
         cur = self.current
         m = self.imu.stats(t_prev, t_ns)
-        params = self.params if m is None else _interval_params(self.noise, self.params, *m)
+        dt_s = (t_ns - t_prev) / NS
+        params = self.params if m is None else _interval_params(self.noise, self.params, *m,
+                                                                 self._manoeuvre_bias_step(k, t_prev, t_ns), dt_s)
         pim = gtsam.PreintegratedCombinedMeasurements(params, cur["bias"])
         self.imu.integrate(pim, t_prev, t_ns)
         pose_i, v_i = cur["pose"], cur["v"]
@@ -1009,7 +1040,6 @@ class StarInertialEstimator:
         values.insert(G(k - 1), g_i)
         values.insert(M(k), gtsam.Rot3(cur["M"]))
         values.insert(Z(k), np.array([cur.get("z", 0.0)]))
-        dt_s = (t_ns - t_prev) / NS
         graph.add(gtsam.BetweenFactorRot3(M(k - 1), M(k), gtsam.Rot3(), gtsam.noiseModel.Isotropic.Sigma(
             3, math.radians(self.cfg.mount_rw_arcsec_rt_s / 3600.0) * math.sqrt(dt_s))))
         graph.add(gtsam.BetweenFactorVector(Z(k - 1), Z(k), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(
@@ -1073,6 +1103,23 @@ class StarInertialEstimator:
         self.online_rows.append((t_ns, np.asarray(pose.translation()), v, pose.rotation().matrix(), bias.accelerometer(),
                                  bias.gyroscope(), cov_p, obs is not None, Mh, z, c))
 
+    def _manoeuvre_bias_step(self, k: int, t0_ns: int, t1_ns: int) -> np.ndarray | None:
+        """The accelerometer's effective-bias step variance over interval k (None: no widening)."""
+        if self.cfg.bias_walk_in_manoeuvres == "off":
+            return None
+        m = self.imu.mean(t0_ns, t1_ns)
+        if m is None:
+            return None
+        f = np.asarray(m[0], dtype=np.float64)
+        if self._f_ref_body is None:
+            self._f_ref_body = self._f_prev_body = f
+            return None
+        var, self._f_prev_body = manoeuvre_bias_step_var(self.noise, self._f_prev_body, f, self._f_ref_body)
+        if not np.any(var > 0.0):
+            return None
+        self._bias_step_var[k] = var
+        return var
+
     def _next_resolve_s(self, elapsed_s: float) -> float:
         """When the online re-solve runs next (s after the start): every online_relinearise_s until
         online_relinearise_dense_s, then at each doubling of it."""
@@ -1094,7 +1141,7 @@ class StarInertialEstimator:
         values = self.isam.calculateEstimate()
         self._smooth_pass = 0
         try:
-            graph = self._graph_with_fixes(values)
+            graph = self._graph_with_fixes(values, online=True)
             values, _ = self._gauss_newton(graph, values, label="online re-solve")
             k = len(self.t) - 1
             newest = [key for key in (X(k), V(k), B(k), M(k), Z(k), C(k)) if values.exists(key)]
@@ -1338,15 +1385,19 @@ class StarInertialEstimator:
             rows.append((float(r @ r), fm.var_coef, fm.var_other + fm.var_along / 2.0))
         return estimate_variance_component(*np.array(rows).T) if rows else None
 
-    def _graph_with_fixes(self, values) -> gtsam.NonlinearFactorGraph:
+    def _graph_with_fixes(self, values, online: bool = False) -> gtsam.NonlinearFactorGraph:
         """The graph with every fix (and transport-rate) factor rebuilt at the current estimate
-        (the graph itself when there is nothing to rebuild: no fix and no gyro calibration)."""
+        (the graph itself when there is nothing to rebuild: no fix and no gyro calibration).
+        online: for the online re-solve, which keeps the online bias walk (``manoeuvre_bias_walk``)."""
         self._smoothed_fixes = []
-        if not (self._fix_meas or self.gyro_cal is not None):
+        if not (self._fix_meas or self.gyro_cal is not None or self._bias_step_var):
             return self.graph
         out = gtsam.NonlinearFactorGraph()
         rebuilt = set(self.fix_factor_index.values()) | set(self.transport_factor_index.values())
-        imu_factors = self._reintegrated_imu_factors(values) if self.gyro_cal is not None else {}
+        # reintegrated with the whole flight's gyro calibration, or without the online bias widening
+        keep_walk = online or self.cfg.bias_walk_in_manoeuvres == "both"
+        drop_walk = not keep_walk and bool(self._bias_step_var)
+        imu_factors = self._reintegrated_imu_factors(values, keep_walk) if self.gyro_cal is not None or drop_walk else {}
         for i in range(self.graph.size()):
             if i not in rebuilt:
                 out.add(imu_factors.get(i, self.graph.at(i)))
@@ -1365,19 +1416,22 @@ class StarInertialEstimator:
                 out.add(f)
         return out
 
-    def _reintegrated_imu_factors(self, values) -> dict[int, gtsam.NonlinearFactor]:
+    def _reintegrated_imu_factors(self, values, keep_walk: bool) -> dict[int, gtsam.NonlinearFactor]:
         """Every IMU factor preintegrated again with the final gyro calibration, about the current bias.
 
         Online, each interval was integrated with the calibration known at its time (none
-        before the first turn); the smoother has the whole flight's.
+        before the first turn); the smoother has the whole flight's. keep_walk: with the bias
+        walk's widening in manoeuvres (``manoeuvre_bias_walk``).
         """
+        steps = self._bias_step_var if keep_walk else {}
         out = {}
         warn, self.imu.warn = self.imu.warn, lambda message: None  # its gaps were reported the first time
         try:
             for k, i in self.imu_factor_index.items():
                 t0, t1 = self.t[k - 1], self.t[k]
                 m = self.imu.stats(t0, t1)
-                params = self.params if m is None else _interval_params(self.noise, self.params, *m)
+                params = self.params if m is None else _interval_params(self.noise, self.params, *m,
+                                                                         steps.get(k), (t1 - t0) / NS)
                 pim = gtsam.PreintegratedCombinedMeasurements(params, values.atConstantBias(B(k - 1)))
                 self.imu.integrate(pim, t0, t1)
                 out[i] = gtsam.CombinedImuFactorWithGravityVector(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), G(k - 1), pim)

@@ -23,6 +23,9 @@ NS = 1_000_000_000
 # 0.49 -> 0.97 and 1.8 -> 2.1 (flight means), consumer RMS better on all four, tactical
 # 40 -> 43 m on average.
 SCALE_FACTOR_WALK_PER_SQRT_MIN = 0.01
+# specific-force changes smaller than this wait to add up before they widen the bias walk
+# (``manoeuvre_bias_step_var``): over the 1 s interval means' noise (consumer MEMS ~0.001 m/s^2)
+MANOEUVRE_DEADBAND_M_S2 = 0.05
 
 
 @dataclass(frozen=True)
@@ -39,6 +42,8 @@ class ImuNoise:
     # manoeuvre that a constant bias cannot follow
     accel_scale_error: float = 0.0
     gyro_scale_error: float = 0.0
+    # the accelerometer's scale factor alone (fraction, 1-sigma per axis): ``manoeuvre_bias_step_var``
+    accel_scale_factor: float = 0.0
     # extra accelerometer bias walk per body axis (added in quadrature)
     accel_bias_rw_axis_m_s2_rt_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
     # in-run bias instability as a first-order Gauss-Markov process about the
@@ -83,6 +88,7 @@ class ImuNoise:
             gyro_turn_on_sigma_rad_s=max(g.gyro_turn_on_bias_rad_s, 1e-6),
             accel_scale_error=g.accel_scale_factor_ppm * 1e-6 + mis,
             gyro_scale_error=g.gyro_scale_factor_ppm * 1e-6 + mis,
+            accel_scale_factor=g.accel_scale_factor_ppm * 1e-6,
             accel_bias_rw_axis_m_s2_rt_s=tuple(float(a) for a in axis),
             accel_bias_gm_sigma_m_s2=g.accel_bias_instability_m_s2 if gm else 0.0,
             gyro_bias_gm_sigma_rad_s=g.gyro_bias_instability_rad_s if gm else 0.0,
@@ -115,20 +121,52 @@ def _imu_params(noise: ImuNoise) -> gtsam.PreintegrationCombinedParams:
     return p
 
 
+def manoeuvre_bias_step_var(noise: ImuNoise, f_prev_body: np.ndarray, f_body: np.ndarray,
+                            f_ref_body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Variance (m^2/s^4, per body axis) of the accelerometer's effective-bias step since f_prev, and
+    the specific force that variance accounts for (the next call's f_prev).
+
+    With a scale factor s the accelerometer's effective bias is b + s f: when the specific
+    force f changes (a climb levelling off takes ~1.2 m/s^2 off the forward axis; a turn
+    adds to the down axis), the bias the graph estimates steps by s df and stays there. A
+    random walk of var s^2 df^2 per interval adds a ramp of N steps up to s^2 df^2 / N
+    (incoherently), so each step gets its share of the change of the squared distance from
+    a reference specific force (the flight's first interval): it telescopes to
+    s^2 (f - f_ref)^2 over a manoeuvre away from the reference, and as much again on the
+    way back; never less than the step itself (where f crosses the reference). Changes under
+    MANOEUVRE_DEADBAND_M_S2 wait until they add up to it: the interval means' own noise would
+    otherwise widen the walk all through steady flight away from the reference. The scale
+    factor only: the axis misalignment's cross-axis steps (m df on the other axes) widened it
+    too far, worse online on the tuning flights (docs/fusion.md).
+    """
+    f_prev, f, ref = (np.asarray(x, dtype=np.float64) for x in (f_prev_body, f_body, f_ref_body))
+    step = f - f_prev
+    moved = np.abs(step) >= MANOEUVRE_DEADBAND_M_S2
+    share = np.maximum(np.abs((f - ref) ** 2 - (f_prev - ref) ** 2), step**2)
+    return np.where(moved, noise.accel_scale_factor**2 * share, 0.0), np.where(moved, f, f_prev)
+
+
 def _interval_params(noise: ImuNoise, base: gtsam.PreintegrationCombinedParams, f_dev_m_s2: float,
-                     rate_rad_s: float) -> gtsam.PreintegrationCombinedParams:
+                     rate_rad_s: float, bias_step_var: np.ndarray | None = None,
+                     dt_s: float = 1.0) -> gtsam.PreintegrationCombinedParams:
     """Preintegration noise for one interval: white noise plus scale-factor/misalignment error of this manoeuvre.
 
     A turn changes the specific force by f_dev and the rate by w: the
     sensor's scale and axis errors then act like a bias step the bias state
     cannot follow; it is added as white noise over the ~1 s interval.
+    bias_step_var: the persistent part, the effective bias's step over the interval
+    (``manoeuvre_bias_step_var``), added to the bias walk.
     """
+    base_walk = np.diag(base.getBiasAccCovariance())
+    extra_walk = np.zeros(3) if bias_step_var is None else np.asarray(bias_step_var) / max(dt_s, 1e-3)
     if noise.accel_scale_error * f_dev_m_s2 < 0.2 * noise.accel_noise_m_s2_rt_hz and \
-            noise.gyro_scale_error * rate_rad_s < 0.2 * noise.gyro_noise_rad_s_rt_hz:
+            noise.gyro_scale_error * rate_rad_s < 0.2 * noise.gyro_noise_rad_s_rt_hz and \
+            np.all(extra_walk < 0.04 * base_walk):
         return base
     p = _imu_params(noise)
     p.setAccelerometerCovariance(np.eye(3) * (noise.accel_noise_m_s2_rt_hz**2 + (noise.accel_scale_error * f_dev_m_s2) ** 2))
     p.setGyroscopeCovariance(np.eye(3) * (noise.gyro_noise_rad_s_rt_hz**2 + (noise.gyro_scale_error * rate_rad_s) ** 2))
+    p.setBiasAccCovariance(np.diag(base_walk + extra_walk))
     return p
 
 
