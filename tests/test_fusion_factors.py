@@ -291,6 +291,6 @@ def test_manoeuvre_bias_step_adds_up_to_the_scale_factor_step():
     # the interval's bias walk carries it; steady flight keeps the datasheet walk
     base = _imu_params(noise)
     p = _interval_params(noise, base, 0.0, 0.0, out / 10, 1.0)
-    walk = np.diag(base.getBiasAccCovariance())
-    assert np.diag(p.getBiasAccCovariance())[0] == pytest.approx(walk[0] + out[0] / 10)
+    datasheet = np.diag(base.getBiasAccCovariance())
+    assert np.diag(p.getBiasAccCovariance())[0] == pytest.approx(datasheet[0] + out[0] / 10)
     assert _interval_params(noise, base, 0.0, 0.0, np.zeros(3), 1.0) is base
