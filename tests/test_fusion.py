@@ -47,13 +47,28 @@ def _run(log, stamps, obs, imu=None, cfg=FusionConfig(), smooth=True):
                       baro=baro_heights(log), smooth=smooth)
 
 
-def _horizontal_error_m(log, traj) -> np.ndarray:
+def _north_east_error_m(log, traj) -> tuple[np.ndarray, np.ndarray]:
     tr = log.truth
     i = np.clip(np.searchsorted(tr.t_ns, traj.t_ns), 0, len(tr.t_ns) - 1)
     lat_t, lon_t, _ = earth.geodetic_from_ecef(tr.position_ecef_m[i])
     lat, lon, _ = earth.geodetic_from_ecef(traj.position_ecef_m)
-    n, e = earth.north_east_error_m(lat_t, lon_t, lat, lon)
-    return np.hypot(n, e)
+    return earth.north_east_error_m(lat_t, lon_t, lat, lon)
+
+
+def _horizontal_error_m(log, traj) -> np.ndarray:
+    return np.hypot(*_north_east_error_m(log, traj))
+
+
+def _horizontal_nees(log, traj) -> np.ndarray:
+    """Per state: the horizontal error against the truth in its own (east, north) covariance."""
+    n, e = _north_east_error_m(log, traj)
+    out = np.empty(len(n))
+    for k, p in enumerate(traj.position_ecef_m):
+        lat, lon, _ = earth.geodetic_from_ecef(p)
+        E = earth.ecef_R_enu(float(lat), float(lon))[:, :2]
+        d = np.array([e[k], n[k]])
+        out[k] = d @ np.linalg.solve(E.T @ traj.cov_position_ecef_m2[k] @ E, d)
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -497,16 +512,7 @@ def test_consumer_online_stays_consistent_after_the_climb_levels_off(tmp_path):
     log, t, obs = _flight(tmp_path / "level_off.mcap", 50, imu_grade="consumer_mems")
     res = _run(log, t, obs, cfg=FusionConfig(imu_grade="consumer_mems"), smooth=False)
     traj = res.online
-    tr = log.truth
-    i = np.clip(np.searchsorted(tr.t_ns, traj.t_ns), 0, len(tr.t_ns) - 1)
-    lat, lon, _ = earth.geodetic_from_ecef(traj.position_ecef_m)
-    lat_t, lon_t, _ = earth.geodetic_from_ecef(tr.position_ecef_m[i])
-    n, e = earth.north_east_error_m(lat_t, lon_t, lat, lon)
-    nees = []
-    for k in np.flatnonzero((traj.t_ns - log.imu.t_ns[0]) / NS >= 160.0):
-        E = earth.ecef_R_enu(float(lat[k]), float(lon[k]))[:, :2]
-        d = np.array([e[k], n[k]])
-        nees.append(float(d @ np.linalg.solve(E.T @ traj.cov_position_ecef_m2[k] @ E, d)))
+    nees = _horizontal_nees(log, traj)[(traj.t_ns - log.imu.t_ns[0]) / NS >= 160.0]
     assert len(nees) > 60 and np.mean(nees) < 5.0, np.mean(nees)
 
 

@@ -316,6 +316,8 @@ def causal_floor(tmp, grade, seed, minutes):
     log = simulate(tmp, f"fw_{grade}_{seed}", duration_s=minutes * 60.0, imu_grade=grade, seed=seed)
     stamps, obs = observations(log, np.random.default_rng(seed))
     cfg = FusionConfig(imu_grade=grade)
+    # the batch with the online estimate's model (its bias walk for manoeuvres, if any, kept)
+    batch_cfg = dataclasses.replace(cfg, manoeuvre_bias_walk="both" if cfg.bias_walk_in_manoeuvres != "off" else "off")
     on = fuse(log, stamps, obs, cfg, smooth=False).online
     hz_on, _, nees_on = horizontal_errors(log, on.t_ns, on.position_ecef_m, on.cov_position_ecef_m2)
     t0, T = int(log.imu.t_ns[0]), minutes * 60.0
@@ -332,10 +334,7 @@ def causal_floor(tmp, grade, seed, minutes):
         part = obs[:k + 1]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            # the batch with the online estimate's model (its bias walk for manoeuvres, if any, kept)
-            walk = "both" if cfg.bias_walk_in_manoeuvres != "off" else "off"
-            sm = run_fusion(imu, stamps[:k + 1], lambda i, up: part[i], NOMINAL_BODY_R_CAM,
-                            dataclasses.replace(cfg, manoeuvre_bias_walk=walk), baro=baro).smoothed
+            sm = run_fusion(imu, stamps[:k + 1], lambda i, up: part[i], NOMINAL_BODY_R_CAM, batch_cfg, baro=baro).smoothed
         hz, _, nees = horizontal_errors(log, sm.t_ns[-1:], sm.position_ecef_m[-1:], sm.cov_position_ecef_m2[-1:])
         j = int(np.argmin(np.abs(on.t_ns - sm.t_ns[-1])))
         rows.append((s, hz[0], nees[0], hz_on[j], nees_on[j]))

@@ -419,6 +419,7 @@ class StarInertialEstimator:
         self._f_ref_body: np.ndarray | None = None
         self._f_prev_body: np.ndarray | None = None
         self._bias_step_var: dict[int, np.ndarray] = {}
+        self._manoeuvre_walk = config.bias_walk_in_manoeuvres  # "auto" resolved once, not per keyframe
         self.gyro_cal = self._gyro_calibrator(imu) if config.calibrates_gyro else None
 
     # -- helpers ---------------------------------------------------------------------
@@ -1105,7 +1106,7 @@ class StarInertialEstimator:
 
     def _manoeuvre_bias_step(self, k: int, t0_ns: int, t1_ns: int) -> np.ndarray | None:
         """The accelerometer's effective-bias step variance over interval k (None: no widening)."""
-        if self.cfg.bias_walk_in_manoeuvres == "off":
+        if self._manoeuvre_walk == "off":
             return None
         m = self.imu.mean(t0_ns, t1_ns)
         if m is None:
@@ -1390,13 +1391,14 @@ class StarInertialEstimator:
         (the graph itself when there is nothing to rebuild: no fix and no gyro calibration).
         online: for the online re-solve, which keeps the online bias walk (``manoeuvre_bias_walk``)."""
         self._smoothed_fixes = []
-        if not (self._fix_meas or self.gyro_cal is not None or self._bias_step_var):
+        # the IMU factors are reintegrated with the whole flight's gyro calibration, or without the
+        # online bias widening where the smoother drops it
+        keep_walk = online or self._manoeuvre_walk == "both"
+        drop_walk = not keep_walk and bool(self._bias_step_var)
+        if not (self._fix_meas or self.gyro_cal is not None or drop_walk):
             return self.graph
         out = gtsam.NonlinearFactorGraph()
         rebuilt = set(self.fix_factor_index.values()) | set(self.transport_factor_index.values())
-        # reintegrated with the whole flight's gyro calibration, or without the online bias widening
-        keep_walk = online or self.cfg.bias_walk_in_manoeuvres == "both"
-        drop_walk = not keep_walk and bool(self._bias_step_var)
         imu_factors = self._reintegrated_imu_factors(values, keep_walk) if self.gyro_cal is not None or drop_walk else {}
         for i in range(self.graph.size()):
             if i not in rebuilt:
