@@ -1,5 +1,3 @@
-import sys
+from starfusion.cli import entry_point
 
-from starfusion.cli import main
-
-sys.exit(main())
+entry_point()

@@ -8,18 +8,91 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import signal
 import sys
+import threading
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from starfusion.errors import StarfusionError
 
+EXIT_DATA_LOST = 1  # done, but an input log lost data (or, for fix / fix-log, frames were refused)
 EXIT_INPUT_ERROR = 2
+EXIT_INTERRUPTED = 130
+# Issues printed per log read (log-info lists them all).
+_MAX_ISSUE_LINES = 10
 
 
 def _print_warning(message, category, filename, lineno, file=None, line=None):
     print(f"warning: {message}", file=sys.stderr)
+
+
+def _read_log(path: str):
+    """read_flight_log, printing what the reader found (loss, damage, suspicious data) on stderr."""
+    from starfusion.flightlog import read_flight_log
+    from starfusion.flightlog.summary import data_loss_verdict
+    from starfusion.flightlog.types import IssueKind
+
+    log = read_flight_log(path)
+    shown = [i for i in log.issues if i.kind != IssueKind.MISSING_TOPIC]  # the command says what it needs
+    for issue in shown[:_MAX_ISSUE_LINES]:
+        print(f"warning: {path}: {issue}", file=sys.stderr)
+    if len(shown) > _MAX_ISSUE_LINES:
+        print(f"warning: {path}: ... and {len(shown) - _MAX_ISSUE_LINES} more issues (starfusion log-info {path} "
+              "lists them all)", file=sys.stderr)
+    if shown:
+        print(f"warning: {path}: {data_loss_verdict(log)}", file=sys.stderr)
+    return log
+
+
+def _status_with_losses(status: int, *logs: tuple[str, object]) -> int:
+    """A command's exit status, raised to 1 if a log it read lost data (the output covers what could be read)."""
+    lost = [path for path, log in logs if log.data_lost]
+    if not lost:
+        return status
+    print(f"warning: data were lost reading {', '.join(lost)}: the output covers only what could be read "
+          f"(exit status {EXIT_DATA_LOST})", file=sys.stderr)
+    return max(status, EXIT_DATA_LOST)
+
+
+def _interrupted(output, what: str) -> int:
+    """Ctrl-C or SIGTERM: the partial output keeps what was written, under its ``.partial`` name."""
+    if output.partial.exists():
+        print(f"interrupted: {output.partial} holds {what} (not renamed to {output.path}: incomplete)", file=sys.stderr)
+    else:
+        print("interrupted", file=sys.stderr)
+    return EXIT_INTERRUPTED
+
+
+class _Interrupted(KeyboardInterrupt):
+    """An interrupt whose output has been reported (``main`` returns EXIT_INTERRUPTED)."""
+
+
+class _Durable:
+    """``with _Durable(path, inputs) as output``: the output is written at ``output.partial`` inside the
+    block, committed when it ends, removed if it fails, kept (and said so) if it is interrupted
+    (``starfusion.outputs``). An output path that is an input is refused at once."""
+
+    def __init__(self, path: str, inputs: Sequence[str | None], what: str = "what was written"):
+        from starfusion.outputs import DurableOutput
+
+        self.output = DurableOutput(path, inputs=inputs)
+        self.what = what
+
+    def __enter__(self):
+        return self.output
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc_type is None:
+            self.output.commit()
+        elif issubclass(exc_type, KeyboardInterrupt):
+            _interrupted(self.output, self.what)
+            raise _Interrupted from None
+        else:
+            self.output.discard()
+        return False
 
 
 def _add_zenith(sub) -> None:
@@ -175,10 +248,13 @@ def _read_manifest(path_text: str, required: tuple[str, ...]):
 
     path = Path(path_text)
     try:
-        with path.open(newline="") as f:
+        # utf-8-sig: spreadsheet programs start their CSV with a byte-order mark
+        with path.open(newline="", encoding="utf-8-sig") as f:
             rows = list(csv.DictReader(f))
     except OSError as exc:
         raise InputError(f"manifest {path}: cannot read it ({exc.strerror})") from exc
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise InputError(f"manifest {path}: not a UTF-8 CSV file ({exc}); save it as CSV (UTF-8)") from exc
     if not rows:
         raise InputError(f"manifest {path}: no rows; columns are {','.join(required)} plus optional ones")
     missing = [c for c in required if c not in rows[0]]
@@ -193,8 +269,18 @@ def _row_image_path(folder, row) -> tuple[str, str]:
 
 
 def _row_float(row, name: str) -> float | None:
+    from starfusion.errors import InputError
+
     v = (row.get(name) or "").strip()
-    return float(v) if v else None
+    if not v:
+        return None
+    try:
+        x = float(v)
+    except ValueError:
+        raise InputError(f"column {name} is {v!r}, not a number: pass a number (or leave it empty)") from None
+    if not math.isfinite(x):
+        raise InputError(f"column {name} is {v!r}: pass a finite number (or leave it empty)")
+    return x
 
 
 MANIFEST_COLUMNS = ("image", "utc", "focal_px")
@@ -253,6 +339,7 @@ def _cmd_calibrate(args) -> int:
             raise InputError(f"--fit term {t!r} is unknown: pass a comma list of focal,k1,k2,pp")
         fit.extend(terms[t.strip()])
     folder, rows = _read_manifest(args.manifest, ("image", "utc"))
+    output = _Durable(args.output, [args.manifest, args.camera, *(_row_image_path(folder, r)[1] for r in rows)])
     frames, camera = [], None
     for i, row in enumerate(rows, start=2):
         image, image_path = _row_image_path(folder, row)
@@ -264,7 +351,8 @@ def _cmd_calibrate(args) -> int:
         stars = detect_stars(loaded.pixels, saturation_adu=loaded.saturation_adu)
         frames.append(CalibrationFrame(stars, parse_utc_ns(row["utc"].strip()), up))
     cal = calibrate_camera(frames, camera, default_solver(args.solver), fit=tuple(fit))
-    Path(args.output).write_text(json.dumps(cal.camera.to_dict(), indent=2) + "\n")
+    with output as out:
+        out.partial.write_text(json.dumps(cal.camera.to_dict(), indent=2) + "\n")
     c = cal.camera
     print(f"{cal.frames_used} frames, {cal.stars_used} stars; residual {cal.rms_before_arcsec:.2f}\" -> {cal.rms_after_arcsec:.2f}\" RMS")
     print(f"fx = fy = {c.fx_px:.3f} px, cx = {c.cx_px:.2f}, cy = {c.cy_px:.2f}, k1 = {c.dist_coeffs[0]:+.5f}, k2 = {c.dist_coeffs[1]:+.5f}")
@@ -349,11 +437,11 @@ def _add_simulate(sub) -> None:
 
 def _cmd_simulate(args) -> int:
     from starfusion.errors import InputError
-    from starfusion.sim.simulate import SimulationConfig, config_from_json, simulate_flight
+    from starfusion.sim.simulate import SimulationConfig, config_from_json
     from starfusion.timeutil import parse_utc_ns
 
     if args.config:
-        return _report_simulation(simulate_flight(config_from_json(args.config), args.output))
+        return _simulate_to(config_from_json(args.config), args.output, inputs=[args.config])
     gaps = []
     for g in args.cloud_gap:
         vals = _floats(g.replace(":", ","), (2,), "--cloud-gap")
@@ -371,11 +459,15 @@ def _cmd_simulate(args) -> int:
         baro_rate_hz=args.baro_rate_hz, baro_noise_pa=args.baro_noise_pa,
         baro_offset_sigma_m=args.baro_offset_sigma_m, baro_drift_m_per_h=args.baro_drift_m_per_h,
     )
-    return _report_simulation(simulate_flight(cfg, args.output))
+    return _simulate_to(cfg, args.output)
 
 
-def _report_simulation(s) -> int:
-    print(f"wrote {s.path}: {s.duration_s:.0f} s, {s.frames} frames, {s.imu_samples} IMU samples, "
+def _simulate_to(cfg, path: str, inputs: Sequence[str] = ()) -> int:
+    from starfusion.sim.simulate import simulate_flight
+
+    with _Durable(path, inputs, "the flight simulated so far (a readable log)") as output:
+        s = simulate_flight(cfg, output.partial)
+    print(f"wrote {path}: {s.duration_s:.0f} s, {s.frames} frames, {s.imu_samples} IMU samples, "
           f"{s.gnss_samples} GNSS fixes, {s.file_size_bytes / 1e6:.1f} MB in {s.wall_time_s:.1f} s "
           f"({s.real_time_factor:.1f}x real time)")
     return 0
@@ -399,27 +491,34 @@ def _add_fix_log(sub) -> None:
 
 
 def _cmd_fix_log(args) -> int:
-    from starfusion.flightlog import read_flight_log
     from starfusion.flightlog.writer import FlightLogWriter
-    from starfusion.logfix import UNKNOWN_ALTITUDE_VARIANCE_M2, fix_flight_log
+    from starfusion.logfix import FIX_LOG_METADATA, UNKNOWN_ALTITUDE_VARIANCE_M2, fix_flight_log, vertical_sigma_arcsec
 
-    log = read_flight_log(args.log)
-    result = fix_flight_log(log, vertical=args.vertical, sigma_up_arcsec=args.sigma_up_arcsec)
-    with FlightLogWriter(args.output, metadata={"source_log": str(args.log), "vertical": result.vertical,
-                                                "sigma_up_arcsec": result.sigma_up_arcsec}) as out:
-        for f in result.fixes:
-            if args.json:
-                print(json.dumps(f.to_dict()), flush=True)
-            if f.ok:
-                c = f.covariance_ne_m2
-                cov_enu = [[c[1, 1], c[1, 0], 0.0], [c[0, 1], c[0, 0], 0.0], [0.0, 0.0, UNKNOWN_ALTITUDE_VARIANCE_M2]]
-                out.write_fix(f.t_utc_ns, f.latitude_deg, f.longitude_deg, float("nan"), cov_enu)
+    output = _Durable(args.output, [args.log], "the fixes made so far")  # refuses an input as output now
+    log = _read_log(args.log)
+
+    def write(f) -> None:
+        if args.json:
+            print(json.dumps(f.to_dict()), flush=True)
+        if f.ok:
+            c = f.covariance_ne_m2
+            cov_enu = [[c[1, 1], c[1, 0], 0.0], [c[0, 1], c[0, 0], 0.0], [0.0, 0.0, UNKNOWN_ALTITUDE_VARIANCE_M2]]
+            out.write_fix(f.t_utc_ns, f.latitude_deg, f.longitude_deg, float("nan"), cov_enu)
+
+    sigma_up = vertical_sigma_arcsec(args.vertical, args.sigma_up_arcsec)
+    with output as target, FlightLogWriter(target.partial, metadata={"source_log": str(args.log), "vertical": args.vertical,
+                                                                     "sigma_up_arcsec": sigma_up}) as out:
+        out.write_source_metadata(args.log, log)
+        result = fix_flight_log(log, vertical=args.vertical, sigma_up_arcsec=sigma_up, on_fix=write)
+        out.write_metadata(FIX_LOG_METADATA, {"status": "complete", "frames": str(len(result.fixes)),
+                                              "fixed": str(result.solved)})
     refused = [f for f in result.fixes if not f.ok]
+    lost = "; the log lost data, so frames in its damaged part are not counted" if log.data_lost else ""
     print(f"{result.solved} of {len(result.fixes)} frames fixed (vertical: {result.vertical}, "
-          f"{result.sigma_up_arcsec:g}\" 1-sigma); wrote {args.output}", file=sys.stderr if args.json else sys.stdout)
+          f"{result.sigma_up_arcsec:g}\" 1-sigma){lost}; wrote {args.output}", file=sys.stderr if args.json else sys.stdout)
     for f in refused[:10]:
         print(f"refused frame at {f.t_utc_ns}: {f.reason}", file=sys.stderr)
-    return 0 if result.solved else 1
+    return _status_with_losses(0 if result.solved else 1, (args.log, log))
 
 
 def _fusion_args(p) -> None:
@@ -466,43 +565,34 @@ def _fusion_config(args, **kw):
 
 
 def _run_fusion_cmd(args, *, smooth: bool, estimators: tuple[str, ...], **kw) -> int:
-    import signal
-    import threading
-
-    from starfusion.flightlog import read_flight_log
     from starfusion.fusion.flightlog_fusion import FusionOutput, fuse_flight_log, fusion_summary
+    from starfusion.outputs import DurableOutput
 
     cfg = _fusion_config(args, **kw)
-    log = read_flight_log(args.log)
+    output = DurableOutput(args.output, inputs=[args.log])
+    log = _read_log(args.log)
     progress = (lambda m: print(m, file=sys.stderr, flush=True)) if args.progress else None
-
-    def terminate(signum, frame):  # SIGTERM ends the run like Ctrl-C: the output is closed, not cut
-        raise KeyboardInterrupt
-
-    out = FusionOutput(args.output, source=args.log, config=cfg, estimators=estimators)
-    main_thread = threading.current_thread() is threading.main_thread()  # signals can only be set there
-    previous = signal.signal(signal.SIGTERM, terminate) if main_thread else None
+    out = FusionOutput(output.partial, source=args.log, config=cfg, estimators=estimators, source_log=log)
     try:
         result, fixes = fuse_flight_log(log, cfg, smooth=smooth, start_from_gnss=args.start_from_gnss, progress=progress,
                                         on_state=out.online_state)
         out.finish(result)
     except KeyboardInterrupt:
         out.close("interrupted")
-        print(f"interrupted: {args.output} holds the {out.written.get('online', 0)} online states estimated so far",
-              file=sys.stderr)
-        return 130
+        return _interrupted(output, f"the {out.written.get('online', 0)} online states estimated so far")
     except BaseException:
         out.close("failed")
         if not any(out.written.values()):  # refused before the first state (e.g. no frames): leave no file
-            Path(args.output).unlink(missing_ok=True)
+            output.discard()
+        else:
+            print(f"{output.partial} holds the {out.written.get('online', 0)} online states estimated before the failure",
+                  file=sys.stderr)
         raise
-    finally:
-        if main_thread:
-            signal.signal(signal.SIGTERM, previous)
+    output.commit()
     refused = [f for f in fixes if f is not None and not f.ok]
     rows = ", ".join(f"{n} {name}" for name, n in out.written.items())
     print(f"wrote {args.output}: {rows} states; {fusion_summary(result)}; {len(refused)} frames refused")
-    return 0
+    return _status_with_losses(0, (args.log, log))
 
 
 def _add_smooth(sub) -> None:
@@ -549,10 +639,10 @@ def _add_evaluate(sub) -> None:
 def _cmd_evaluate(args) -> int:
     from starfusion.errors import InputError
     from starfusion.evaluate import evaluate_track, plot_evaluation
-    from starfusion.flightlog import read_flight_log
 
-    est_log = read_flight_log(args.output_log)
-    truth = read_flight_log(args.truth).gnss
+    est_log = _read_log(args.output_log)
+    truth_log = _read_log(args.truth)
+    truth = truth_log.gnss
     streams = {}
     if len(est_log.zenith_fixes):
         streams["zenith_fixes"] = est_log.zenith_fixes
@@ -577,7 +667,7 @@ def _cmd_evaluate(args) -> int:
                 line += (f"; horizontal RMS {h['rms_m']:.1f} m, median {h['median_m']:.1f} m, 95th {h['p95_m']:.1f} m, "
                          f"max {h['max_m']:.1f} m; mean NEES {d['mean_horizontal_nees'] or float('nan'):.2f} (2 ideal)")
             print(line)
-    return 0
+    return _status_with_losses(0, (args.output_log, est_log), (args.truth, truth_log))
 
 
 def _add_log_info(sub) -> None:
@@ -590,13 +680,12 @@ def _add_log_info(sub) -> None:
 def _cmd_log_info(args) -> int:
     from starfusion.flightlog.mcap_io import read_flight_log
     from starfusion.flightlog.summary import summarize
-    from starfusion.flightlog.types import LOSS_KINDS
 
     log = read_flight_log(args.log)
     print(summarize(log))
-    # 1 only when data was lost or dropped; informational issues (e.g. rosbag2's
-    # receive-time log_time) are printed but do not fail
-    return 1 if any(i.kind in LOSS_KINDS for i in log.issues) else 0
+    # 1 only when data was lost or dropped; damage that holds no data (magic, summary) and
+    # informational issues (e.g. rosbag2's receive-time log_time) are printed but do not fail
+    return EXIT_DATA_LOST if log.data_lost else 0
 
 
 def _add_demo(sub) -> None:
@@ -626,19 +715,48 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def _sigterm_as_interrupt(signum, frame):
+    raise KeyboardInterrupt  # SIGTERM ends a command like Ctrl-C: outputs are closed, not cut
+
+
+def main(argv: Sequence[str] | None = None, *, ignore_sigterm_after: bool = False) -> int:
+    """Run one command; returns its exit status (0 done, 1 refused or data lost, 2 bad input, 130 interrupted).
+
+    ignore_sigterm_after: leave SIGTERM ignored on return (the console command is exiting, so a late
+    SIGTERM must not turn its status into 143); otherwise the previous handler is restored.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
-    with warnings.catch_warnings():
-        warnings.showwarning = _print_warning
-        try:
-            return int(args.func(args) or 0)
-        except StarfusionError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return EXIT_INPUT_ERROR
-        except BrokenPipeError:
-            return 0
+    main_thread = threading.current_thread() is threading.main_thread()  # signals can only be set there
+    previous = signal.signal(signal.SIGTERM, _sigterm_as_interrupt) if main_thread else None
+    try:
+        with warnings.catch_warnings():
+            warnings.showwarning = _print_warning
+            try:
+                return int(args.func(args) or 0)
+            except StarfusionError as exc:
+                print(f"error: {exc}", file=sys.stderr)
+                return EXIT_INPUT_ERROR
+            except BrokenPipeError:
+                return 0
+            except _Interrupted:  # the command has said what its output holds
+                return EXIT_INTERRUPTED
+            except KeyboardInterrupt:  # a command that had nothing to keep
+                print("interrupted", file=sys.stderr)
+                return EXIT_INTERRUPTED
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, signal.SIG_IGN if ignore_sigterm_after else previous)
+
+
+def entry_point() -> None:
+    """The ``starfusion`` console command: ``main``, then exit with its status.
+
+    A SIGTERM that arrives once the command is done (while the interpreter
+    shuts down) is ignored, so the exit status stays the command's own.
+    """
+    sys.exit(main(ignore_sigterm_after=True))
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry_point()

@@ -83,6 +83,8 @@ _DISC_EDGE_FLUX_FRACTION = 0.9
 # Background model: polynomial degree (vignetting is ~r^2 + r^4) and node spacing of its table.
 _POLY_DEGREE = 4
 _NODE_STEP_PX = 16
+# Smaller images cannot hold a star field a frame can be solved from (and defeat the background grid).
+MIN_FRAME_SIDE_PX = 16
 
 
 @dataclass(frozen=True)
@@ -140,6 +142,7 @@ def detect_stars(
     max_stars: int = 200,
     gain_e_per_adu: float | None = None,
     background_block_px: int = 64,
+    min_streak_length_px: float | None = None,
 ) -> StarList:
     """Find stars in one frame, brightest (largest flux) first.
 
@@ -151,6 +154,9 @@ def detect_stars(
     the brighter stars (the filter then uses 1.2 px). gain_e_per_adu: adds
     star shot noise to SNR and ``sigma_px``; None treats the frame as
     background-limited. background_block_px: background grid spacing.
+    min_streak_length_px: candidates on a line feature at least this long
+    (satellite and aircraft streaks) are dropped (``starfusion.streaks``);
+    None: a tenth of the image diagonal; inf: keep them.
 
     An empty, cloudy or bright sky gives fewer or no stars, never an error;
     see ``assess_frame``. Raises InputError for non-2-D, empty or all
@@ -241,10 +247,25 @@ def detect_stars(
     hot_map = work.get_zeroed("hot_map", img.shape, np.uint8).reshape(-1)
     hot_map[hot_idx] = 1
     try:
+        keep &= ~_on_streaks(px, py, filt_peak, keep, filtered, threshold, sigma_filter, min_streak_length_px)
         return _finish(img, bg, flat, flat_f, width, height, px, py, idx, filt_peak, keep, hot_map, max_stars,
                        saturation_adu, sigma_filter, psf_sigma_px, gain_e_per_adu)
     finally:
         hot_map[hot_idx] = 0
+
+
+def _on_streaks(px, py, filt_peak, keep, filtered, threshold, sigma_filter, min_length_px) -> np.ndarray:
+    """Candidates that are fragments of a line feature (``starfusion.streaks``)."""
+    from starfusion.streaks import find_streaks
+
+    on = np.zeros(len(px), bool)
+    if min_length_px is not None and not np.isfinite(min_length_px):
+        return on  # streak removal switched off
+    sel = np.flatnonzero(keep)
+    _, on_sel = find_streaks(px[sel], py[sel], filt_peak[sel], filtered, threshold, psf_sigma_px=sigma_filter,
+                             min_length_px=min_length_px)
+    on[sel[on_sel]] = True
+    return on
 
 
 def _finish(img, bg, flat, flat_f, width, height, px, py, idx, filt_peak, keep, hot_map, max_stars,
@@ -347,12 +368,17 @@ def assess_frame(
     min_snr: float = 10.0,
     max_background_fraction: float = 0.5,
 ) -> FrameQuality:
-    """Classify a detection result: bright sky, too few stars, or usable."""
+    """Classify a detection result: too small an image, bright sky, too few stars, or usable."""
     good = int(np.count_nonzero((stars.snr >= min_snr) & ~stars.saturated))
     fraction = None
     if saturation_adu is not None and saturation_adu > 0:
         fraction = float(stars.background_adu / saturation_adu)
-    if fraction is not None and fraction >= max_background_fraction:
+    if min(stars.width_px, stars.height_px) < MIN_FRAME_SIDE_PX:
+        usable, reason = False, (
+            f"the image is {stars.width_px}x{stars.height_px} px: too small to hold a star field "
+            f"(at least {MIN_FRAME_SIDE_PX} px a side); pass a star-camera frame"
+        )
+    elif fraction is not None and fraction >= max_background_fraction:
         usable, reason = False, (
             f"sky background is {100 * fraction:.0f}% of saturation (daylight, twilight or glare)"
         )

@@ -133,11 +133,8 @@ def plot_evaluation(ev: Evaluation, estimate, truth, out_dir, label: str) -> lis
     ax.set_title(f"{label}: horizontal RMS {ev.horizontal.rms_m:.1f} m, 95th {ev.horizontal.p95_m:.1f} m")
     ax.grid(True, alpha=0.3)
     ax.legend()
-    p = out / f"{label}_error.png"
     fig.tight_layout()
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(_save(fig, out / f"{label}_error.png"))
     fig, ax = plt.subplots(figsize=(6, 6))
     ax.plot(truth.longitude_deg, truth.latitude_deg, "k-", lw=1, label="GNSS truth")
     ax.plot(estimate.longitude_deg, estimate.latitude_deg, ".", ms=3, label=label)
@@ -146,9 +143,20 @@ def plot_evaluation(ev: Evaluation, estimate, truth, out_dir, label: str) -> lis
     ax.set_aspect(1.0 / max(np.cos(np.radians(np.mean(truth.latitude_deg))), 1e-3))
     ax.grid(True, alpha=0.3)
     ax.legend()
-    p = out / f"{label}_track.png"
     fig.tight_layout()
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(_save(fig, out / f"{label}_track.png"))
     return paths
+
+
+def _save(fig, path):
+    """The figure as a PNG at ``path``, renamed into place when written (``starfusion.outputs``)."""
+    import matplotlib.pyplot as plt
+
+    from starfusion.outputs import DurableOutput
+
+    output = DurableOutput(path, option="--plot-dir")
+    try:
+        fig.savefig(output.partial, dpi=110, format="png")
+    finally:
+        plt.close(fig)
+    return output.commit()

@@ -24,6 +24,7 @@ VERTICALS = ("accelerometer", "truth")
 DEFAULT_ACCEL_SIGMA_UP_ARCSEC = 206.0
 # A zenith fix says nothing about height: NavSatFix wants a finite variance, so a huge one.
 UNKNOWN_ALTITUDE_VARIANCE_M2 = 1e12
+FIX_LOG_METADATA = "starfusion.fix_log"  # metadata record written when every frame has been fixed
 
 
 @dataclass(frozen=True)
@@ -37,6 +38,13 @@ class LogFixes:
     @property
     def solved(self) -> int:
         return sum(f.ok for f in self.fixes)
+
+
+def vertical_sigma_arcsec(vertical: str, sigma_up_arcsec: float | None = None) -> float:
+    """The vertical's 1-sigma: as given, else 0 for the truth and 1 mg (206") for the accelerometer."""
+    if sigma_up_arcsec is not None:
+        return float(sigma_up_arcsec)
+    return 0.0 if vertical == "truth" else DEFAULT_ACCEL_SIGMA_UP_ARCSEC
 
 
 def accelerometer_up_body(log, t_ns: int, half_window_s: float) -> np.ndarray:
@@ -53,6 +61,23 @@ def accelerometer_up_body(log, t_ns: int, half_window_s: float) -> np.ndarray:
     return f / n  # at rest the accelerometer reads +g upward
 
 
+# The truth is sampled at 10 Hz: a frame farther than this from every sample lies outside the truth.
+_TRUTH_MAX_GAP_S = 0.1
+
+
+def _vertical_cam(log, frame, vertical: str, body_R_cam: np.ndarray) -> np.ndarray:
+    """The zenith in the camera frame for one frame: from the simulator's truth or the accelerometer."""
+    if vertical == "truth":
+        from starfusion.sim.simulate import truth_at
+
+        gap_ns = int(np.min(np.abs(log.truth.t_ns - int(frame.t_ns))))
+        if gap_ns > _TRUTH_MAX_GAP_S * 1e9:
+            raise InputError(f"no /truth/state sample within {_TRUTH_MAX_GAP_S} s of the frame (nearest {gap_ns / 1e9:.1f} s)")
+        return truth_at(log, frame.t_ns)[3]
+    half = 0.5 * (frame.exposure_s if np.isfinite(frame.exposure_s) else 0.5)
+    return body_R_cam.T @ accelerometer_up_body(log, frame.t_ns, half)
+
+
 def fix_flight_log(
     log,
     *,
@@ -61,8 +86,9 @@ def fix_flight_log(
     options: FixOptions = FixOptions(),
     solver=None,
     progress: Callable[[str], None] | None = None,
+    on_fix: Callable[[ZenithFix], None] | None = None,
 ) -> LogFixes:
-    """Fix every frame of ``log`` (a ``FlightLog``)."""
+    """Fix every frame of ``log`` (a ``FlightLog``); ``on_fix(fix)`` sees each as it is made (to stream it out)."""
     if vertical not in VERTICALS:
         raise InputError(f"vertical {vertical!r}: pass one of {', '.join(VERTICALS)}")
     if log.camera_info is None:
@@ -71,20 +97,19 @@ def fix_flight_log(
         raise InputError("vertical 'truth' needs a simulated log with /truth/state; pass vertical='accelerometer'")
     camera = log.camera_info.to_camera_model()
     body_R_cam = log.transform("body", "star_camera").parent_R_child
-    if sigma_up_arcsec is None:
-        sigma_up_arcsec = 0.0 if vertical == "truth" else DEFAULT_ACCEL_SIGMA_UP_ARCSEC
+    sigma_up_arcsec = vertical_sigma_arcsec(vertical, sigma_up_arcsec)
     solver = default_solver() if solver is None else solver
     fixes = []
     for frame in log.frames():
-        if vertical == "truth":
-            from starfusion.sim.simulate import truth_at
-
-            up_cam = truth_at(log, frame.t_ns)[3]
+        try:
+            up_cam = _vertical_cam(log, frame, vertical, body_R_cam)
+        except InputError as exc:  # this frame has no vertical (an IMU gap, a truncated log): refused, not the run
+            fixes.append(ZenithFix(status="refused", reason=f"no vertical for this frame: {exc}", t_utc_ns=int(frame.t_ns)))
         else:
-            half = 0.5 * (frame.exposure_s if np.isfinite(frame.exposure_s) else 0.5)
-            up_cam = body_R_cam.T @ accelerometer_up_body(log, frame.t_ns, half)
-        fixes.append(zenith_fix(frame.image, frame.t_ns, camera, up_cam=up_cam, sigma_up_arcsec=sigma_up_arcsec,
-                                solver=solver, options=options))
+            fixes.append(zenith_fix(frame.image, frame.t_ns, camera, up_cam=up_cam, sigma_up_arcsec=sigma_up_arcsec,
+                                    solver=solver, options=options))
+        if on_fix is not None:
+            on_fix(fixes[-1])
         if progress:
             progress(f"fix-log: frame {frame.index + 1}/{log.n_frames}, {sum(f.ok for f in fixes)} fixed")
     return LogFixes(tuple(fixes), vertical, float(sigma_up_arcsec))

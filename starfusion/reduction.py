@@ -166,9 +166,9 @@ class _EpochTerms:
     eo: iers.EarthOrientation
 
 
-def _epoch_terms(t_ns: np.ndarray) -> _EpochTerms:
+def _epoch_terms(t_ns: np.ndarray, *, warn: bool = True) -> _EpochTerms:
     utc1, utc2 = _utc_jd(t_ns)
-    eo = iers.earth_orientation(utc1, utc2)
+    eo = iers.earth_orientation(utc1, utc2, warn=warn)
     tai1, tai2 = _erfa_quiet(erfa.utctai, utc1, utc2)
     tt1, tt2 = erfa.taitt(tai1, tai2)
     ut11, ut12 = _erfa_quiet(erfa.utcut1, utc1, utc2, eo.dut1_s)
@@ -257,7 +257,9 @@ def site_from_icrs_zenith(
     axis) or ``cov_ne_arcsec2`` ((..., 2, 2), north/east of the zenith
     direction), ``time_sigma_s`` (clock), plus UT1-UTC and polar-motion
     uncertainty from the IERS table; outside the table an
-    ``EarthOrientationWarning`` is issued and UT1-UTC counts as 0 +- 0.52 s.
+    ``EarthOrientationWarning`` is issued and UT1-UTC counts as 0 +- 0.52 s
+    (more after 2035, ``starfusion.iers``). Times before 1960 or from 2100
+    on raise ``TimeInputError``.
     """
     if method not in METHODS:
         raise InputError(f"method {method!r} is unknown: pass one of {', '.join(METHODS)}")
@@ -314,8 +316,9 @@ def itrs_R_cirs(t_utc_ns: int) -> np.ndarray:
 
     Geocentric apparent (CIRS) directions become Earth-fixed ones; what is left
     for a topocentric observer is diurnal aberration (< 0.32"), which
-    ``site_from_icrs_zenith`` applies at the zenith.
+    ``site_from_icrs_zenith`` applies at the zenith. An out-of-table time
+    is not warned about here: the fix that needs this rotation already has.
     """
-    ep = _epoch_terms(np.atleast_1d(np.asarray(t_utc_ns, dtype=np.int64)))
+    ep = _epoch_terms(np.atleast_1d(np.asarray(t_utc_ns, dtype=np.int64)), warn=False)
     rpom = erfa.pom00(ep.eo.xp_rad[0], ep.eo.yp_rad[0], ep.sp[0])
     return erfa.c2tcio(np.eye(3), ep.era_rad[0], rpom)

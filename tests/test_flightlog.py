@@ -569,8 +569,11 @@ def test_truncated_copies_yield_the_prefix(streams, log_bytes):
     prev = -1
     for n in cuts:
         log = read_flight_log(io.BytesIO(log_bytes[:n]))
-        assert log.issues_of(IssueKind.TRUNCATED, ""), n
-        assert_consistent(log, streams)
+        complete = assert_consistent(log, streams)
+        if complete:  # cut after the data section: only the summary and footer are gone, nothing is lost
+            assert log.issues_of(IssueKind.DAMAGED, "") and not log.data_lost, (n, log.issues)
+        else:
+            assert log.issues_of(IssueKind.TRUNCATED, "") and log.data_lost, (n, log.issues)
         # a prefix: everything up to the last IMU sample read is there
         k = len(log.imu)
         np.testing.assert_array_equal(log.imu.t_ns, streams["imu"].t_ns[:k])
@@ -617,7 +620,7 @@ def test_damaged_chunk_header_in_the_middle_is_skipped(streams, log_bytes):
     assert log.imu.t_ns[-1] == streams["imu"].t_ns[-1]  # data after the damage is read
     # without a summary (a truncated file damaged inside) the next chunk is found by searching
     log = read_flight_log(io.BytesIO(bytes(data[:-200])))
-    assert log.issues_of(IssueKind.TRUNCATED, "")
+    assert log.issues_of(IssueKind.DAMAGED, "")  # the cut took only the summary and footer
     assert any("resumed at the chunk" in i.message for i in log.issues_of(IssueKind.CORRUPT, ""))
     assert not assert_consistent(log, streams)
     assert log.imu.t_ns[-1] == streams["imu"].t_ns[-1]

@@ -283,7 +283,7 @@ def test_no_solvable_frame_is_a_clear_error(flight):
     from starfusion.errors import InputError
 
     log, t, obs = flight
-    with pytest.raises(InputError, match="no frame of the flight could be solved"):
+    with pytest.raises(InputError, match=r"none of the \d+ frames within the IMU.s time span .* could be solved"):
         _run(log, t, [None] * len(obs), smooth=False)
 
 

@@ -9,6 +9,7 @@ import pytest
 
 from starfusion.cli import main
 from starfusion.flightlog import read_flight_log
+from starfusion.outputs import partial_path
 
 
 @pytest.fixture(scope="module")
@@ -104,8 +105,9 @@ def test_interrupted_run_keeps_the_states_so_far(rendered, monkeypatch, capsys, 
     before = signal.getsignal(signal.SIGTERM)
     _interrupt_at_step(monkeypatch, 10, interrupt)
     assert main(["smooth", str(path), "-o", str(out)]) == 130
-    assert "interrupted" in capsys.readouterr().err
-    log = read_flight_log(out)
+    assert f"interrupted: {partial_path(out)} holds" in capsys.readouterr().err
+    assert not out.exists()  # incomplete: it keeps its .partial name
+    log = read_flight_log(partial_path(out))
     assert not [i for i in log.issues if i.kind != "missing_topic"], log.issues  # a complete file: no truncation
     assert 9 <= len(log.trajectories["online"]) <= 11
     assert "smoothed" not in log.trajectories
@@ -119,7 +121,7 @@ def test_killed_run_leaves_a_readable_file(rendered, monkeypatch, tmp_path):
 
     d, path = rendered
     out, snapshot = d / "killed.mcap", tmp_path / "at_kill.mcap"
-    _interrupt_at_step(monkeypatch, 12, lambda: shutil.copyfile(out, snapshot))
+    _interrupt_at_step(monkeypatch, 12, lambda: shutil.copyfile(partial_path(out), snapshot))
     assert main(["run", str(path), "-o", str(out)]) == 0
     log = read_flight_log(snapshot)
     assert any(i.kind == "truncated" for i in log.issues)

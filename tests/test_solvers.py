@@ -34,7 +34,7 @@ from starfusion.solvers.epoch import (
     radec_to_unit,
 )
 from starfusion.solvers.refit import RAD_TO_ARCSEC
-from starfusion.solvers.tetra3 import TetraSolver, build_tetra3_database, database_epoch_jyear
+from starfusion.solvers.tetra3 import EPOCH_TOLERANCE_YEARS, TetraSolver, build_tetra3_database, database_epoch_jyear
 from starfusion.stars import StarList
 from starfusion.timeutil import parse_utc_ns
 
@@ -181,6 +181,11 @@ def test_proper_motion_applied_when_present():
     np.testing.assert_allclose(kept.dirs_icrs, radec_to_unit(none.ra_deg, none.dec_deg))
     assert database_epoch_jyear(2026.3, real) == 2026.0
     assert database_epoch_jyear(2026.3, none) == 2016.0
+    # one database per 10-year span about the catalogue epoch: a new year builds none,
+    # and no observation is more than EPOCH_TOLERANCE_YEARS from its database's epoch
+    assert {database_epoch_jyear(y, real) for y in (2021.1, 2024.0, 2027.0, 2030.9)} == {2026.0}
+    for y in np.linspace(1890.0, 2110.0, 441):
+        assert abs(database_epoch_jyear(y, real) - y) <= EPOCH_TOLERANCE_YEARS
 
 
 def test_cone_query_matches_brute_force(sky):

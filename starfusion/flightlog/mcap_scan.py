@@ -233,7 +233,7 @@ class McapScanner:
             tail_ok = self.f.read(8) == MAGIC
         header_ok = len(head) == 17 and head[8] == Opcode.HEADER and _RECORD_HEADER.unpack(head[8:])[1] < 2**20
         if tail_ok or header_ok:
-            self._issue(IssueKind.CORRUPT, "the MCAP magic at the start of the file is damaged; read on regardless")
+            self._issue(IssueKind.DAMAGED, "the MCAP magic at the start of the file is damaged; read on regardless")
             return
         kind = _sniff(head)
         raise InputError(f"{self.name}: not an MCAP file ({kind}); pass an MCAP flight log (docs/flight_log.md)")
@@ -249,14 +249,14 @@ class McapScanner:
         self.footer_ok = True  # the file reaches its end magic, so it was not cut short
         opcode, length = _RECORD_HEADER.unpack_from(tail)
         if opcode != Opcode.FOOTER or length != 20:
-            self._issue(IssueKind.CORRUPT, "the footer record is damaged; the summary is ignored")
+            self._issue(IssueKind.DAMAGED, "the footer record is damaged; the summary is ignored")
             return
         summary_start, offset_start, summary_crc = struct.unpack_from("<QQI", tail, 9)
         footer_at = self.size - _FOOTER_BYTES - 8
         if summary_start == 0:
             return
         if not 8 <= summary_start <= footer_at:
-            self._issue(IssueKind.CORRUPT, f"the footer points at byte {summary_start}, outside the file; the summary is ignored")
+            self._issue(IssueKind.DAMAGED, f"the footer points at byte {summary_start}, outside the file; the summary is ignored")
             return
         self.f.seek(summary_start)
         data = self.f.read(footer_at - summary_start)
@@ -264,7 +264,7 @@ class McapScanner:
             crc = zlib.crc32(data)
             crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 20, summary_start, offset_start), crc)
             if crc != summary_crc:
-                self._issue(IssueKind.CORRUPT, "the summary section fails its CRC; it is ignored and the whole file is scanned")
+                self._issue(IssueKind.DAMAGED, "the summary section fails its CRC; it is ignored and the whole file is scanned")
                 return
         summary = _Summary(summary_start)
         pos = 0
@@ -286,7 +286,7 @@ class McapScanner:
                     summary.chunk_offsets.append(_parse(rec, ChunkIndex.read).chunk_start_offset)
                 pos += 9 + length
         except Exception as exc:  # only reachable with summary_crc == 0
-            self._issue(IssueKind.CORRUPT, f"the summary section cannot be parsed ({exc}); it is ignored")
+            self._issue(IssueKind.DAMAGED, f"the summary section cannot be parsed ({exc}); it is ignored")
             return
         summary.chunk_offsets.sort()
         self.summary = summary
@@ -446,9 +446,9 @@ class McapScanner:
         """Issues that need the whole pass: orphaned messages, counts short of the summary's."""
         if self.complete and not self.footer_ok and self.summary is None:
             self._issue(
-                IssueKind.TRUNCATED,
-                f"the file is truncated: it ends at byte {self.size} without an MCAP footer (writer interrupted while "
-                "finishing?); the data section is complete, only the summary and footer are missing",
+                IssueKind.DAMAGED,
+                f"the file ends at byte {self.size} without its summary and footer (writer interrupted while "
+                "finishing?); the data section is complete, so nothing is lost",
             )
         for cid, n in sorted(self.orphans.items()):
             self._issue(IssueKind.LOST, f"{n} messages on channel id {cid} are lost: its channel record was in an unreadable part")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from starfusion.flightlog.checks import BARO_MIN_PLAUSIBLE_PA
-from starfusion.flightlog.types import FlightLog, IssueKind
+from starfusion.flightlog.types import LOSS_KINDS, FlightLog, IssueKind
 from starfusion.timeutil import format_utc_ns
 
 _NS = 1e9
@@ -72,9 +72,21 @@ def summarize(log: FlightLog, max_issues: int = 40) -> str:
         lines.append("  no issues")
     else:
         lines.append(f"  issues ({len(log.issues)}):")
-        order = sorted(log.issues, key=lambda i: (i.kind not in (IssueKind.TRUNCATED, IssueKind.CORRUPT, IssueKind.LOST), i.topic))
+        order = sorted(log.issues, key=lambda i: (i.kind not in LOSS_KINDS, i.topic))
         for issue in order[:max_issues]:
             lines.append(f"    {issue}")
         if len(order) > max_issues:
             lines.append(f"    ... and {len(order) - max_issues} more")
+    lines.append(f"  {data_loss_verdict(log)}")
     return "\n".join(lines)
+
+
+def data_loss_verdict(log: FlightLog) -> str:
+    """One line: whether data in the file did not reach the streams, and what else was damaged."""
+    lost = sorted({str(i.kind) for i in log.issues if i.kind in LOSS_KINDS})
+    damaged = [i for i in log.issues if i.kind == IssueKind.DAMAGED]
+    if lost:
+        return f"data lost: yes ({', '.join(lost)})"
+    if damaged:
+        return f"data lost: none; {len(damaged)} damaged part(s) that hold no data (see the issues)"
+    return "data lost: none"

@@ -24,7 +24,8 @@ class IssueKind(enum.StrEnum):
     """What went wrong while reading a flight log (docs/flight_log.md, "Issues")."""
 
     TRUNCATED = "truncated"  # the file ends early; what follows the cut is lost
-    CORRUPT = "corrupt"  # bytes that cannot be read (bad CRC, bad record, bad magic)
+    CORRUPT = "corrupt"  # bytes that cannot be read where data were (bad chunk, bad record, bad metadata)
+    DAMAGED = "damaged"  # damaged bytes that hold no data (magic, footer, summary): read without them, nothing lost
     LOST = "lost"  # messages known to exist (summary counts, sequence gaps) but not read
     MISSING_TOPIC = "missing_topic"
     WRONG_TYPE = "wrong_type"  # topic carries a message type the reader does not take
@@ -582,3 +583,8 @@ class FlightLog:
 
     def issues_of(self, kind: IssueKind | str, topic: str | None = None) -> list[LogIssue]:
         return [i for i in self.issues if i.kind == kind and (topic is None or i.topic == topic)]
+
+    @property
+    def data_lost(self) -> bool:
+        """True when data that was in the file did not reach the streams (an issue of a ``LOSS_KINDS`` kind)."""
+        return any(i.kind in LOSS_KINDS for i in self.issues)

@@ -48,6 +48,8 @@ from starfusion.flightlog.types import (
 FORMAT_VERSION = "1"
 RUN_METADATA = "starfusion"  # metadata record: format version, writer, user keys
 TRUTH_METADATA = "starfusion.truth"  # metadata record: run-level truth, JSON values
+SOURCE_METADATA = "starfusion.source"  # metadata record: the log an output was made from, and its issues
+_MAX_SOURCE_ISSUES = 50
 ESTIMATORS = ("online", "smoothed")
 
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
@@ -289,6 +291,18 @@ class FlightLogWriter:
         data = {str(k): v if isinstance(v, str) else _json(name, k, v) for k, v in values.items()}
         data[METADATA_CRC_KEY] = metadata_crc(name, data)
         self._mcap.add_metadata(name, data)
+
+    def write_source_metadata(self, path: str | os.PathLike, log: FlightLog) -> None:
+        """What the output was made from: the input log's path and what its reader found (lost data, damage)."""
+        from starfusion.flightlog.summary import data_loss_verdict
+
+        self.write_metadata(SOURCE_METADATA, {
+            "path": str(path),
+            "data_lost": "true" if log.data_lost else "false",
+            "verdict": data_loss_verdict(log),
+            "issue_count": str(len(log.issues)),
+            "issues": [str(i) for i in log.issues[:_MAX_SOURCE_ISSUES]],
+        })
 
     def write_truth_metadata(self, **values: Any) -> None:
         """Run-level truth (docs/flight_log.md): e.g. imu_grade="tactical", body_R_cam=3x3,

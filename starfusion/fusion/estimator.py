@@ -1561,7 +1561,16 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
                 timing["estimate_s"] += time.perf_counter() - t1
                 break
     if start is None:
-        raise InputError("no frame of the flight could be solved: the estimator needs at least one star fix to start")
+        from starfusion.timeutil import format_utc_ns
+
+        span = f"the IMU's time span ({format_utc_ns(t_imu0)} .. {format_utc_ns(t_imu1)})"
+        if not inside:
+            raise InputError(f"no frame lies within {span}: the {len(frame_t)} frames "
+                             f"({format_utc_ns(int(frame_t.min()))} .. {format_utc_ns(int(frame_t.max()))}) "
+                             "have no IMU samples around them (a truncated log?); the estimator needs both")
+        raise InputError(f"none of the {len(inside)} frames within {span} could be solved "
+                         f"({len(frame_t) - len(inside)} more lie outside it): the estimator needs at least one "
+                         "star fix to start")
     est.record_first()
     if on_state is not None:
         on_state(*est.online_rows[0][:2], est.online_rows[0][6])

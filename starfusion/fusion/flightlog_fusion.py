@@ -55,6 +55,9 @@ def fuse_flight_log(log, config: FusionConfig = FusionConfig(), *, smooth: bool 
                     on_state: Callable | None = None) -> tuple[FusionResult, list]:
     """Run the estimator over ``log`` (a ``FlightLog``): every frame plate-solved at its turn.
 
+    The log's own issues (``log.issues``, ``log.data_lost``) are the caller's to
+    report; the command line prints them and records them in its output.
+
     Returns the result and the per-frame ``ZenithFix`` list (refused ones
     carry their reason). on_state(t_ns, position_ecef_m, cov_ecef_m2): each
     online state as it is estimated (``FusionOutput.online_state``).
@@ -74,8 +77,6 @@ def fuse_flight_log(log, config: FusionConfig = FusionConfig(), *, smooth: bool 
     if baro is None:
         warnings.warn("the log has no /baro: the height is held only by a weak prior (stars and IMU give none)",
                       stacklevel=2)
-    for issue in log.issues:
-        warnings.warn(f"flight log: {issue}", stacklevel=2)
     frame_t = np.asarray(log.frame_times_ns, dtype=np.int64)
     fixes: list = [None] * len(frame_t)
     last_frame: dict = {}  # the frame observe() read last, for its trails (step() follows observe())
@@ -128,10 +129,12 @@ class FusionOutput:
     ``starfusion_fusion.result`` (status, frames used, mount and baro offset
     estimates) follow at the end. ``close(status)`` is safe after a failure:
     the file ends with a proper summary and says how the run ended.
+    source_log: the ``FlightLog`` read from ``source``; its issues go into
+    the ``starfusion.source`` record.
     """
 
     def __init__(self, path, *, source: str = "", config: FusionConfig | None = None,
-                 estimators: tuple[str, ...] = ("online", "smoothed")):
+                 estimators: tuple[str, ...] = ("online", "smoothed"), source_log=None):
         from dataclasses import asdict
 
         from starfusion.flightlog.writer import FlightLogWriter
@@ -142,6 +145,8 @@ class FusionOutput:
         self.estimators = estimators
         self.written: dict[str, int] = {name: 0 for name in estimators}
         self._out = FlightLogWriter(path, metadata={"starfusion_fusion": meta}, max_chunk_duration_s=1.0)
+        if source_log is not None:  # the input's path and what its reader found (lost data, damage)
+            self._out.write_source_metadata(source, source_log)
         self._done = False
 
     def online_state(self, t_ns: int, position_ecef_m: np.ndarray, cov_position_ecef_m2: np.ndarray) -> None:
