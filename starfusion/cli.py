@@ -25,6 +25,39 @@ EXIT_INTERRUPTED = 130
 _MAX_ISSUE_LINES = 10
 
 
+class _Choices:
+    """An option's allowed values: the library constant that names them, read when first needed (checking a
+    value, printing help), so that building the parser imports none of the modules that own them."""
+
+    def __init__(self, module: str, name: str):
+        self.module, self.name = module, name
+
+    def _values(self) -> tuple:
+        import importlib
+
+        return tuple(getattr(importlib.import_module(self.module), self.name))
+
+    def __contains__(self, value) -> bool:
+        return value in self._values()
+
+    def __iter__(self):
+        return iter(self._values())
+
+
+METHODS = _Choices("starfusion.reduction", "METHODS")
+SOLVERS = _Choices("starfusion.fix", "SOLVERS")
+VERTICALS = _Choices("starfusion.logfix", "VERTICALS")
+PROFILES = _Choices("starfusion.sim.flight", "PROFILES")
+IMU_GRADES = _Choices("starfusion.sim.imu", "IMU_GRADES")
+SIM_IMU_GRADES = _Choices("starfusion.sim.imu", "SIMULATED_IMU_GRADES")
+BINNINGS = _Choices("starfusion.sim.simulate", "BINNINGS")
+FRAME_FORMATS = _Choices("starfusion.flightlog.writer", "FRAME_FORMATS")
+COUPLINGS = _Choices("starfusion.fusion.config", "COUPLINGS")
+BIAS_MODELS = _Choices("starfusion.fusion.config", "BIAS_MODELS")
+GYRO_CALIBRATIONS = _Choices("starfusion.fusion.config", "GYRO_CALIBRATIONS")
+MANOEUVRE_BIAS_WALKS = _Choices("starfusion.fusion.config", "MANOEUVRE_BIAS_WALKS")
+
+
 def _print_warning(message, category, filename, lineno, file=None, line=None):
     print(f"warning: {message}", file=sys.stderr)
 
@@ -105,7 +138,7 @@ def _add_zenith(sub) -> None:
     p.add_argument("--ra-deg", type=float, required=True, help="right ascension of the zenith, degrees [0, 360)")
     p.add_argument("--dec-deg", type=float, required=True, help="declination of the zenith, degrees [-90, 90]")
     p.add_argument("--time", required=True, help="UTC instant with a zone, e.g. 2018-07-10T18:21:13Z")
-    p.add_argument("--method", choices=("rigorous", "usno"), default="rigorous",
+    p.add_argument("--method", choices=METHODS, default="rigorous",
                    help="rigorous (ERFA, default) or usno (the paper's method, for comparison)")
     p.add_argument("--sigma-arcsec", type=float, default=None, help="1-sigma of the zenith direction per axis")
     p.add_argument("--time-sigma-s", type=float, default=None, help="1-sigma of the time stamp, seconds")
@@ -146,6 +179,15 @@ def _floats(text: str, n: tuple[int, ...], what: str) -> tuple[float, ...]:
     return vals
 
 
+def _add_output_option(p, what: str) -> None:
+    p.add_argument("-o", "--output", required=True, help=what)
+
+
+def _add_solver_option(p) -> None:
+    p.add_argument("--solver", choices=SOLVERS, default="tetra3rs",
+                   help="plate solver: tetra3rs (default) or astrometry (astrometry.net, tools/install_astrometry.sh)")
+
+
 def _add_fix(sub) -> None:
     p = sub.add_parser(
         "fix",
@@ -157,8 +199,8 @@ def _add_fix(sub) -> None:
     p.add_argument("--manifest", help="CSV with columns image,utc,focal_px[,cx,cy,up_x,up_y,up_z]; one JSON line per row")
     p.add_argument("--time", help="mid-exposure UTC with a zone, e.g. 2018-07-10T18:21:13.25Z")
     p.add_argument("--focal-px", type=float, help="focal length in pixels (focal_mm / pixel_mm)")
-    p.add_argument("--cx", type=float, default=None, help="principal point column (default image centre)")
-    p.add_argument("--cy", type=float, default=None, help="principal point row (default image centre)")
+    p.add_argument("--cx-px", type=float, default=None, help="principal point column, px (default image centre)")
+    p.add_argument("--cy-px", type=float, default=None, help="principal point row, px (default image centre)")
     p.add_argument("--dist", default=None, help="OpenCV distortion k1,k2,p1,p2[,k3]")
     p.add_argument("--camera", default=None, help="camera JSON file (see docs/conventions.md); replaces the flags above")
     p.add_argument("--up", default="0,0,1", help="zenith direction in the camera frame (default 0,0,1: level, looking up)")
@@ -168,7 +210,7 @@ def _add_fix(sub) -> None:
     p.add_argument("--pressure-hpa", type=float, default=None,
                    help="air pressure for refraction of the stars (default standard at --height-m; 0 = none)")
     p.add_argument("--temperature-c", type=float, default=10.0, help="air temperature, deg C (default 10)")
-    p.add_argument("--solver", choices=("tetra3rs", "astrometry"), default="tetra3rs")
+    _add_solver_option(p)
     p.add_argument("--json", action="store_true", help="print JSON (always on with --manifest)")
     p.set_defaults(func=_cmd_fix)
 
@@ -227,7 +269,7 @@ def _cmd_fix(args) -> int:
     if not args.image or not args.time:
         raise InputError("pass IMAGE --time UTC --focal-px F (or --manifest FILE.csv)")
     dist = _floats(args.dist, (4, 5), "--dist") if args.dist else None
-    out = {"image": args.image, **_fix_one(args.image, args.time, args.focal_px, args.cx, args.cy, args.up, dist, args)}
+    out = {"image": args.image, **_fix_one(args.image, args.time, args.focal_px, args.cx_px, args.cy_px, args.up, dist, args)}
     if args.json:
         print(json.dumps(out))
     elif out["status"] == "ok":
@@ -320,8 +362,8 @@ def _add_calibrate(sub) -> None:
     p.add_argument("--focal-px", type=float, default=None, help="starting focal length in pixels")
     p.add_argument("--camera", default=None, help="starting camera JSON file (instead of --focal-px)")
     p.add_argument("--fit", default="focal,k1,pp", help="terms to fit: focal,k1,k2,pp (default focal,k1,pp)")
-    p.add_argument("-o", "--output", required=True, help="camera JSON file to write")
-    p.add_argument("--solver", choices=("tetra3rs", "astrometry"), default="tetra3rs")
+    _add_output_option(p, "camera JSON file to write")
+    _add_solver_option(p)
     p.set_defaults(func=_cmd_calibrate)
 
 
@@ -373,7 +415,7 @@ def _add_solver_db(sub) -> None:
     p.add_argument("--fov-min-deg", type=float, default=10.0, help="smallest horizontal field of view (default 10)")
     p.add_argument("--fov-max-deg", type=float, default=40.0, help="largest horizontal field of view (default 40)")
     p.add_argument("--epoch-jyear", type=float, default=None, help="epoch of the star positions (default: this year)")
-    p.add_argument("--output", default=None, help="database file (default: the cache the solver uses)")
+    p.add_argument("-o", "--output", default=None, help="database file (default: the cache the solver uses)")
     p.add_argument("--force", action="store_true", help="rebuild even if the file exists")
     p.set_defaults(func=_cmd_solver_db)
 
@@ -403,20 +445,21 @@ def _add_simulate(sub) -> None:
         description="Simulate a flight on the rotating WGS84 Earth with ground truth and write it as MCAP "
         "with ROS 2 messages (docs/flight_log.md). Deterministic for a seed.",
     )
-    p.add_argument("-o", "--output", required=True, help="MCAP file to write")
+    _add_output_option(p, "MCAP flight log to write")
     p.add_argument("--config", default=None, help="JSON manifest (e.g. datasets/sample_flight.json); replaces the flags below")
-    p.add_argument("--profile", choices=("small_drone", "fixed_wing", "ship"), default="fixed_wing")
+    p.add_argument("--profile", choices=PROFILES, default="fixed_wing")
     p.add_argument("--duration-s", type=float, default=600.0)
     p.add_argument("--start", default="2025-11-24T20:00:00Z", help="UTC start with a zone")
     p.add_argument("--lat-deg", type=float, default=47.0, help="start latitude (geodetic)")
     p.add_argument("--lon-deg", type=float, default=8.0, help="start longitude")
     p.add_argument("--heading-deg", type=float, default=0.0)
-    p.add_argument("--imu-grade", choices=("consumer_mems", "tactical", "navigation", "ideal"), default="tactical")
+    p.add_argument("--imu-grade", choices=SIM_IMU_GRADES, default="tactical",
+                   help="the IMU's datasheet class (docs/sensors.md); ideal: no errors")
     p.add_argument("--imu-rate-hz", type=float, default=100.0)
     p.add_argument("--frame-rate-hz", type=float, default=1.0, help="0 = no frames")
     p.add_argument("--exposure-s", type=float, default=0.5)
-    p.add_argument("--binning", type=int, choices=(1, 2), default=1, help="2 = 2x2 binned frames (1548x1040)")
-    p.add_argument("--frame-format", choices=("raw", "png"), default="raw", help="sensor_msgs/Image or CompressedImage png")
+    p.add_argument("--binning", type=int, choices=BINNINGS, default=1, help="2 = 2x2 binned frames (1548x1040)")
+    p.add_argument("--frame-format", choices=FRAME_FORMATS, default="raw", help="sensor_msgs/Image or CompressedImage png")
     p.add_argument("--cloud-gap", action="append", default=[], metavar="START_S:DURATION_S",
                    help="overcast window (repeatable)")
     p.add_argument("--clock-offset-s", type=float, default=0.0, help="error of the frame time stamps")
@@ -482,8 +525,9 @@ def _add_fix_log(sub) -> None:
         "no frame could be fixed.",
     )
     p.add_argument("log", help="MCAP flight log with /imu, /star_camera/image, camera_info and /tf_static")
-    p.add_argument("-o", "--output", required=True, help="MCAP file for the fixes")
-    p.add_argument("--vertical", choices=("accelerometer", "truth"), default="accelerometer")
+    _add_output_option(p, "MCAP file for the fixes")
+    p.add_argument("--vertical", choices=VERTICALS, default="accelerometer",
+                   help="accelerometer (default: the specific force over the exposure) or truth (simulated logs)")
     p.add_argument("--sigma-up-arcsec", type=float, default=None,
                    help="1-sigma of the vertical (default 206\" = 1 mg for the accelerometer, 0 for truth)")
     p.add_argument("--json", action="store_true", help="one JSON line per frame on stdout")
@@ -523,41 +567,41 @@ def _cmd_fix_log(args) -> int:
 
 def _fusion_args(p) -> None:
     p.add_argument("log", help="MCAP flight log with /imu, /star_camera/image, camera_info, /tf_static (and /baro)")
-    p.add_argument("-o", "--output", required=True, help="MCAP file for /starfusion/trajectory")
-    p.add_argument("--imu-grade", choices=("consumer_mems", "tactical", "navigation"), default="tactical",
-                   help="the IMU's datasheet class: sets the preintegration noise and bias priors")
-    p.add_argument("--coupling", choices=("tight", "loose"), default="tight",
+    _add_output_option(p, "MCAP file for /starfusion/trajectory")
+    p.add_argument("--imu-grade", choices=IMU_GRADES, default="tactical",
+                   help="the IMU's datasheet class (docs/sensors.md): sets the preintegration noise and bias priors")
+    p.add_argument("--coupling", choices=COUPLINGS, default="tight",
                    help="tight: plate attitudes and zenith fixes as factors; loose: zenith fixes only")
-    p.add_argument("--vehicle-accel-sigma", type=float, default=0.005,
+    p.add_argument("--vehicle-accel-sigma-m-s2", type=float, default=0.005,
                    help="1-sigma (m/s^2) of vehicle acceleration the fix's correction does not model (turbulence, "
                         "speed changes): the start; the fixes' residuals estimate it unless --no-estimate-vehicle-accel")
     p.add_argument("--estimate-vehicle-accel", action=argparse.BooleanOptionalAction, default=True,
                    help="estimate that sigma from the fixes' residuals, online and when smoothing (default: on)")
     p.add_argument("--keyframe-interval-s", type=float, default=1.0, help="state spacing across frame gaps")
-    p.add_argument("--bias-model", choices=("random_walk", "gauss_markov"), default="random_walk",
+    p.add_argument("--bias-model", choices=BIAS_MODELS, default="random_walk",
                    help="IMU bias in-run: random walk (default), or Gauss-Markov about an estimated turn-on bias "
-                        "(measured better for consumer MEMS, worse for tactical: docs/fusion.md)")
-    p.add_argument("--manoeuvre-bias-walk", choices=("auto", "online", "both", "off"), default="auto",
+                        "(docs/benchmarks.md measures both)")
+    p.add_argument("--manoeuvre-bias-walk", choices=MANOEUVRE_BIAS_WALKS, default="auto",
                    help="widen the accelerometer bias walk where the specific force changes (its scale factor "
-                        "steps the bias): online, both (the smoother too: more accurate, underconfident), off; "
-                        "auto (default): online for consumer MEMS, off for tactical and better (docs/fusion.md)")
+                        "steps the bias): online, both (the smoother too), off; auto (default): online for "
+                        "consumer MEMS, off for tactical and better (docs/fusion.md)")
     p.add_argument("--start-from-gnss", action="store_true",
                    help="start from /gps/fix at the first frame (GNSS lost after that); default: unknown start")
-    p.add_argument("--gyro-calibration", choices=("auto", "on", "off"), default="auto",
+    p.add_argument("--gyro-calibration", choices=GYRO_CALIBRATIONS, default="auto",
                    help="estimate the gyro's scale factor and axis error from plate-to-plate rotations; "
-                        "auto (default): on for consumer MEMS, off for tactical and better (measured: docs/fusion.md)")
+                        "auto (default): on for consumer MEMS, off for tactical and better (docs/fusion.md)")
     p.add_argument("--star-flow", action=argparse.BooleanOptionalAction, default=True,
                    help="the camera's rotation between consecutive frames from the stars they share (default: on)")
     p.add_argument("--star-trails", action=argparse.BooleanOptionalAction, default=True,
-                   help="the camera's rate during each exposure from its stars' smear (default: on; measured to "
-                        "add nothing on the benchmark flights: docs/fusion.md)")
+                   help="the camera's rate during each exposure from its stars' smear (default: on)")
+    p.add_argument("--progress", action="store_true", help="progress on stderr")
 
 
 def _fusion_config(args, **kw):
     from starfusion.fusion import FusionConfig
 
     return FusionConfig(imu_grade=args.imu_grade, coupling=args.coupling,
-                        vehicle_accel_sigma_m_s2=args.vehicle_accel_sigma,
+                        vehicle_accel_sigma_m_s2=args.vehicle_accel_sigma_m_s2,
                         estimate_vehicle_accel=args.estimate_vehicle_accel,
                         keyframe_interval_s=args.keyframe_interval_s, bias_model=args.bias_model,
                         gyro_calibration=args.gyro_calibration, use_star_flow=args.star_flow,
@@ -604,7 +648,6 @@ def _add_smooth(sub) -> None:
         "covariances, and the online channel from the same run.",
     )
     _fusion_args(p)
-    p.add_argument("--progress", action="store_true", help="progress on stderr")
     p.set_defaults(func=lambda a: _run_fusion_cmd(a, smooth=True, estimators=("online", "smoothed")))
 
 
@@ -617,7 +660,6 @@ def _add_run(sub) -> None:
     )
     _fusion_args(p)
     p.add_argument("--fixed-lag-s", type=float, default=0.0, help="> 0: fixed-lag smoother of that many seconds")
-    p.add_argument("--progress", action="store_true", help="progress on stderr")
     p.set_defaults(func=lambda a: _run_fusion_cmd(a, smooth=False, estimators=("online",), fixed_lag_s=a.fixed_lag_s))
 
 

@@ -416,13 +416,14 @@ def zenith_fix(
     return replace(fix, stars=stars)
 
 
+SOLVERS = ("tetra3rs", "astrometry")
 _DEFAULT_SOLVERS: dict[str, PlateSolver] = {}
 
 
 def default_solver(name: str = "tetra3rs") -> PlateSolver:
     """A process-wide solver instance (its database stays loaded between frames)."""
-    if name not in ("tetra3rs", "astrometry"):
-        raise InputError(f"solver {name!r} is unknown: pass tetra3rs or astrometry")
+    if name not in SOLVERS:
+        raise InputError(f"solver {name!r} is unknown: pass one of {', '.join(SOLVERS)}")
     if name not in _DEFAULT_SOLVERS:
         if name == "tetra3rs":
             from starfusion.solvers.tetra3 import TetraSolver

@@ -20,7 +20,7 @@ from starfusion.fix import FixOptions, ZenithFix, default_solver, zenith_fix
 
 VERTICALS = ("accelerometer", "truth")
 # 1 mg of accelerometer bias tilts the vertical by 206"; the default sigma of an
-# accelerometer-only vertical at rest (DESIGN.md section 2).
+# accelerometer-only vertical at rest (docs/error_budget.md).
 DEFAULT_ACCEL_SIGMA_UP_ARCSEC = 206.0
 # A zenith fix says nothing about height: NavSatFix wants a finite variance, so a huge one.
 UNKNOWN_ALTITUDE_VARIANCE_M2 = 1e12

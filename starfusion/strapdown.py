@@ -118,6 +118,22 @@ def rotation_angle_rad(a_R_b, a_R_b_other) -> np.ndarray:
     return np.linalg.norm(so3_log(np.swapaxes(np.asarray(a_R_b), -1, -2) @ np.asarray(a_R_b_other)), axis=-1)
 
 
+# --- the accelerometer's vertical ------------------------------------------------------
+
+
+def accelerometer_vertical(f_body_m_s2, *, accel_bias_m_s2=0.0, vehicle_accel_body_m_s2=0.0) -> tuple[np.ndarray, float]:
+    """Unit vector opposite to gravity in the body frame, and its size, from the specific force.
+
+    The accelerometer reads f = a - g (+ bias): at rest +g upward. Less its bias and the
+    vehicle's own acceleration a (body axes), f is the reaction to gravity alone, so it points
+    up. Every vertical from an accelerometer (the single-frame fixes, the fusion's fix factor,
+    its first fix) is this function; the caller says what it knows of bias and acceleration.
+    """
+    up = np.asarray(f_body_m_s2, dtype=np.float64) - accel_bias_m_s2 - vehicle_accel_body_m_s2
+    g = float(np.linalg.norm(up))
+    return up / g, g
+
+
 # --- strapdown -------------------------------------------------------------------
 
 

@@ -68,3 +68,30 @@ def test_console_script_runs_as_module():
     proc = subprocess.run([sys.executable, "-m", "starfusion", "zenith", "--ra-deg", "1", "--dec-deg", "2",
                            "--time", "2018-07-10T18:21:13"], capture_output=True, text=True)
     assert proc.returncode == 2 and "no time zone" in proc.stderr
+
+
+def test_every_documented_command_line_parses():
+    """The command lines of the README and docs/ are valid for today's parser: the '$ starfusion ...'
+    examples parse whole, and every --option an inline `starfusion CMD ...` names exists for CMD."""
+    import re
+    import shlex
+    from pathlib import Path
+
+    from starfusion.cli import build_parser
+
+    root = Path(__file__).resolve().parents[1]
+    parser = build_parser()
+    commands = next(a for a in parser._actions if a.dest == "command").choices  # argparse keeps subparsers here
+    examples, inline = 0, 0
+    for path in [root / "README.md", *sorted((root / "docs").glob("*.md"))]:
+        text = path.read_text()
+        for line in re.findall(r"^\$ starfusion (.+)$", text, flags=re.M):
+            parser.parse_args(shlex.split(line))
+            examples += 1
+        for cmd, rest in re.findall(r"`starfusion ([a-z-]+)((?: [^`]*)?)`", text):
+            assert cmd in commands, f"{path.name}: `starfusion {cmd}` is not a command"
+            known = {s for a in commands[cmd]._actions for s in a.option_strings}
+            for opt in re.findall(r"(--[a-z][a-z0-9-]*)", rest):
+                assert opt in known or opt.replace("--no-", "--") in known, f"{path.name}: `starfusion {cmd}` has no {opt}"
+            inline += 1
+    assert examples >= 10 and inline >= 10, (examples, inline)

@@ -7,8 +7,8 @@ import numpy as np
 from gtsam.symbol_shorthand import X, Z
 
 from starfusion import earth
-from starfusion.fusion import factors
-from starfusion.fusion.estimator import _isam_params
+from starfusion.fusion.factors.baro_height import baro_height
+from starfusion.fusion.backends import isam2_params
 from starfusion.fusion.frozen import FrozenFactors, frozen, local_values
 
 N = 40
@@ -41,7 +41,7 @@ def _steps(prediction_error_m: float):
         else:
             g.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), truth[k - 1].between(pose), odo))
             g.add(gtsam.BetweenFactorVector(Z(k - 1), Z(k), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, 0.01)))
-        g.add(factors.baro_height(X(k), Z(k), 1000.0, 1.0))
+        g.add(baro_height(X(k), Z(k), 1000.0, 1.0))
         g.add(gtsam.PriorFactorPose3(X(k), pose, fix))
         out.append((g, v))
     return out, truth
@@ -49,7 +49,7 @@ def _steps(prediction_error_m: float):
 
 def _run(mode: str, prediction_error_m: float) -> np.ndarray:
     """mode: "python" (iSAM2 with the custom factors), "frozen" (FrozenFactors), "extrapolated" (frozen once, never again)."""
-    isam = gtsam.ISAM2(_isam_params())
+    isam = gtsam.ISAM2(isam2_params())
     steps, truth = _steps(prediction_error_m)
     follower = FrozenFactors()
 
@@ -102,7 +102,7 @@ def test_frozen_factors_reach_isam2_without_their_callbacks():
             H[0] = np.zeros((1, 6))
         return np.zeros(1)
 
-    isam = gtsam.ISAM2(_isam_params())
+    isam = gtsam.ISAM2(isam2_params())
     follower = FrozenFactors()
     truth, _ = _track()
 
@@ -122,7 +122,7 @@ def test_frozen_factors_reach_isam2_without_their_callbacks():
 
 
 def test_local_values_prefers_new_values_then_the_linearisation_point():
-    isam = gtsam.ISAM2(_isam_params())
+    isam = gtsam.ISAM2(isam2_params())
     truth, _ = _track()
     g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
     for k in (0, 1):

@@ -1,8 +1,9 @@
 """The star-inertial estimator end to end on short simulated flights, and its handling of bad data.
 
-Frames are modelled from the truth (starfusion.fusion.plate_model) so that a
-flight of a few minutes runs in seconds; tests/test_fusion_cli.py runs the
-rendered-frame path through the CLI.
+Frames are modelled from the truth (starfusion.fusion.plate_model; ``modelled_flight`` in
+conftest.py) so that a flight of a few minutes runs in seconds; tests/test_fusion_cli.py runs
+the rendered-frame path through the CLI. The pure measurement models are tested in
+tests/test_fusion_measurements.py.
 """
 
 from __future__ import annotations
@@ -12,34 +13,26 @@ import math
 
 import numpy as np
 import pytest
+from conftest import NS, modelled_flight
 
 from starfusion import earth
 from starfusion.flightlog import read_flight_log
 from starfusion.flightlog.types import ImuStream
-from starfusion.fusion import FrameObservation, FusionConfig, FusionWarning, run_fusion
+from starfusion.fusion import Ablations, FusionConfig, FusionWarning, run_fusion
 from starfusion.fusion.flightlog_fusion import baro_heights
-from starfusion.fusion.plate_model import modelled_observations
 from starfusion.sim.imu import NOMINAL_BODY_R_CAM
-from starfusion.sim.simulate import SimulationConfig, simulate_flight
 
-NS = 1_000_000_000
-DURATION_S = 240.0
+pytestmark = pytest.mark.slow  # end-to-end runs of minutes of flight: the full suite, not the fast tier
 
 
-def _flight(path, seed: int, imu_grade: str = "tactical", **kw):
-    """A fixed-wing flight of DURATION_S with modelled frames every second: (log, stamps, observations)."""
-    simulate_flight(SimulationConfig(profile="fixed_wing", duration_s=DURATION_S, frame_rate_hz=0, imu_grade=imu_grade,
-                                     truth_rate_hz=50, seed=seed, **kw), path, progress=None)
-    log = read_flight_log(path)
-    rng = np.random.default_rng(seed)
-    t0 = int(log.imu.t_ns[0])
-    t_true = np.arange(t0 + NS // 2, int(log.imu.t_ns[-1]) - NS // 2, NS, dtype=np.int64)
-    return log, t_true, modelled_observations(log, t_true, rng)
+@pytest.fixture
+def flight(fusion_flight):
+    return fusion_flight
 
 
-@pytest.fixture(scope="module")
-def flight(tmp_path_factory):
-    return _flight(tmp_path_factory.mktemp("fusion") / "flight.mcap", 31)
+@pytest.fixture
+def clean(fusion_clean):
+    return fusion_clean
 
 
 def _run(log, stamps, obs, imu=None, cfg=FusionConfig(), smooth=True):
@@ -71,12 +64,6 @@ def _horizontal_nees(log, traj) -> np.ndarray:
     return out
 
 
-@pytest.fixture(scope="module")
-def clean(flight):
-    log, t, obs = flight
-    return _run(log, t, obs)
-
-
 def test_vehicle_acceleration_is_estimated_from_the_fixes_residuals(flight, clean, tmp_path):
     """Calm air and gusts of 0.03 m/s^2 RMS per axis: the fixes' residuals tell them apart.
 
@@ -89,7 +76,7 @@ def test_vehicle_acceleration_is_estimated_from_the_fixes_residuals(flight, clea
     """
     from starfusion.fusion.flightlog_fusion import known_start_from_gnss
 
-    gusty = _flight(tmp_path / "gusty.mcap", 31, turbulence_m_s2=0.03)
+    gusty = modelled_flight(tmp_path / "gusty.mcap", 31, turbulence_m_s2=0.03)
     res = _run(*gusty)
     # online the estimate comes from the fixes' offsets from the prediction, whose own sigma is
     # kilometres for minutes from an unknown start: the GNSS start makes it sharp in 4 minutes
@@ -154,13 +141,12 @@ def test_transport_rate_in_place_of_fixes(flight):
     are built and that the estimate stays covered by its covariance.
     """
     log, t, obs = flight
-    att = _run(log, t, obs, cfg=FusionConfig(use_fixes=False))
-    tr = _run(log, t, obs, cfg=FusionConfig(use_fixes=False, use_transport_rate=True))
+    att = _run(log, t, obs, cfg=FusionConfig(ablations=Ablations(use_fixes=False)))
+    tr = _run(log, t, obs, cfg=FusionConfig(ablations=Ablations(use_fixes=False, use_transport_rate=True)))
     assert att.transport_factors == 0 and tr.transport_factors >= 0.2 * tr.frames_used
     for res in (att, tr):
         err = _horizontal_error_m(log, res.smoothed)
         sig = np.sqrt(np.trace(res.smoothed.cov_position_ecef_m2, axis1=1, axis2=2))
-        print(np.sqrt(np.mean(err**2)), np.mean(err < 3 * sig))
         assert np.all(np.isfinite(err)) and np.mean(err < 3 * sig) > 0.9
 
 
@@ -287,53 +273,21 @@ def test_no_solvable_frame_is_a_clear_error(flight):
         _run(log, t, [None] * len(obs), smooth=False)
 
 
-def test_config_validation():
-    from starfusion.errors import InputError
-
-    with pytest.raises(InputError, match="coupling"):
-        FusionConfig(coupling="sideways")
-    with pytest.raises(InputError, match="vehicle_accel_sigma"):
-        FusionConfig(vehicle_accel_sigma_m_s2=-1.0)
-    with pytest.raises(InputError, match="transport_rate_baseline_s"):
-        FusionConfig(transport_rate_baseline_s=0.0)
-    with pytest.raises(InputError, match="bias_model"):
-        FusionConfig(bias_model="constant")
-    with pytest.raises(InputError, match="fix_rate.*plates, gyro"):
-        FusionConfig(fix_rate="accelerometer")
-    with pytest.raises(InputError, match="speed_change_floor_m_s2.*positive"):
-        FusionConfig(speed_change_floor_m_s2=float("nan"))
-    with pytest.raises(InputError, match="online_relinearise_s"):
-        FusionConfig(online_relinearise_s=-1.0)
-    with pytest.raises(InputError, match="online_relinearise_dense_s.*positive"):
-        FusionConfig(online_relinearise_dense_s=0.0)
-    with pytest.raises(InputError, match="mount_sigma_deg.*positive"):
-        FusionConfig(mount_sigma_deg=float("nan"))  # it sets the start prior (_raw_fix_sigma_m) too
-    with pytest.raises(InputError, match="manoeuvre_bias_walk.*auto, online, both, off"):
-        FusionConfig(manoeuvre_bias_walk=True)
-    assert FusionConfig(imu_grade="consumer_mems").bias_walk_in_manoeuvres == "online"
-    assert FusionConfig().bias_walk_in_manoeuvres == "off"  # tactical: 300 ppm
-    with pytest.raises(InputError, match="initial_position_sigma_m.*or None"):
-        FusionConfig(initial_position_sigma_m=-5.0)
-    assert FusionConfig().initial_position_sigma_m is None  # the first fix's own error
-    assert math.isfinite(FusionConfig().huber_k)
-    assert isinstance(FrameObservation(0, np.eye(3), np.eye(3)).exposure_s, float)
-
-
 def test_solver_failure_keeps_the_estimate_so_far(flight, monkeypatch):
     """GTSAM throwing mid-flight (e.g. an indeterminate system): a warning, the estimate up to there, no crash."""
-    from starfusion.fusion.estimator import StarInertialEstimator
+    from starfusion.fusion.backends import Isam2Backend
 
     log, t, obs = flight
     calls = {"n": 0}
-    original = StarInertialEstimator._update
+    original = Isam2Backend.add
 
-    def flaky(self, graph, values, stamps):
-        calls["n"] += 1
-        if calls["n"] == 120:
+    def flaky(self, graph, values, stamps, last=None):
+        calls["n"] += bool(stamps)  # a keyframe's update (the re-solve's restart has no new states)
+        if stamps and calls["n"] == 120:
             raise RuntimeError("Indeterminate linear system detected while working near variable x119")
-        return original(self, graph, values, stamps)
+        return original(self, graph, values, stamps, last)
 
-    monkeypatch.setattr(StarInertialEstimator, "_update", flaky)
+    monkeypatch.setattr(Isam2Backend, "add", flaky)
     with pytest.warns(FusionWarning, match="estimator failed"):
         res = _run(log, t, obs)
     assert 100 <= len(res.online) < 125 and len(res.smoothed) == len(res.online)
@@ -363,55 +317,6 @@ def test_gyro_calibration_on_and_off(flight, clean):
         assert np.all(np.isfinite(err)) and np.mean(err < 3 * sig) > 0.9
 
 
-def _true_cam_rate(log, t_ns: int) -> np.ndarray:
-    """The camera's rate relative to the Earth at t (camera axes), from the 50 Hz truth."""
-    from starfusion.strapdown import matrix_from_quat_wxyz, so3_log
-
-    tr = log.truth
-    body_R_cam = np.asarray(tr.metadata["body_R_cam"])
-    i = int(np.searchsorted(tr.t_ns, t_ns))
-    Ra, Rb = (matrix_from_quat_wxyz(tr.ecef_quat_wxyz_body[j][None])[0] @ body_R_cam for j in (i - 1, i + 1))
-    return so3_log(Ra.T @ Rb) / ((tr.t_ns[i + 1] - tr.t_ns[i - 1]) / NS)
-
-
-@pytest.mark.parametrize("centred", [True, False])
-def test_plate_rate_is_within_its_covariance_and_sharper_than_the_gyro(flight, centred):
-    """The body rate for the fix's vehicle acceleration, from the plates around a frame.
-
-    Centred on the frame (smoothing) or extrapolated from the two intervals before it
-    (online). Against the truth's rate relative to the Earth: within its stated covariance
-    (chi-square, 3 DOF), and at least 3x closer than the gyro's over the exposure, whose white
-    noise times the speed is the fix error it removes.
-    """
-    from starfusion.fusion.estimator import StarInertialEstimator
-
-    log, t, obs = flight
-    est = StarInertialEstimator(FusionConfig(), log.imu, NOMINAL_BODY_R_CAM)
-    solved = {k: o for k, o in enumerate(obs) if o is not None}
-    est.attitude_ok = set(solved)
-    body_R_cam = np.asarray(log.truth.metadata["body_R_cam"])
-    W = earth.EARTH_RATE_ECEF_RAD_S
-    chi2, err_plate, err_gyro = [], [], []
-    for k in sorted(solved):
-        # online, the frames after k are not there yet
-        est.frames = solved if centred else {i: o for i, o in solved.items() if i <= k}
-        w_true = _true_cam_rate(log, obs[k].t_ns)
-        # the gyro's rate as an estimator that has not yet found its bias (10 deg/h) sees it
-        w_gyro = body_R_cam.T @ est._exposure_imu(obs[k])[1] - obs[k].ecef_R_cam.T @ W
-        got = est._plate_rate(k, None if centred else w_gyro)
-        if got is None:
-            continue
-        w_cam, cov = got
-        d = w_cam - w_true
-        chi2.append(float(d @ np.linalg.solve(cov, d)))
-        err_plate.append(float(np.linalg.norm(d)))
-        err_gyro.append(float(np.linalg.norm(w_gyro - w_true)))
-    assert len(chi2) > 50  # frames in fast turns are refused by the plate model (> 3 deg/s)
-    assert 1.0 < np.mean(chi2) < 6.0  # chi-square, 3 DOF: 3
-    assert np.percentile(chi2, 99) < 3 * 11.3  # no kink at a turn's start far outside it
-    assert np.median(err_gyro) > 3 * np.median(err_plate)
-
-
 def test_fix_gate_sigma_carries_velocity_bias_and_mount_through_the_fix(flight):
     """The gate's prediction sigma of a fix: position, and velocity, bias and mount through J.
 
@@ -419,55 +324,39 @@ def test_fix_gate_sigma_carries_velocity_bias_and_mount_through_the_fix(flight):
     sigma alone did not have (consumer MEMS: the gate refused the fixes that would correct the
     velocity). Checked block by block against iSAM2's single-key marginals.
     """
-    from gtsam.symbol_shorthand import B, M, V
+    from gtsam.symbol_shorthand import B, M, V, X
 
-    from starfusion.fusion.estimator import StarInertialEstimator, _enu_basis, _FixMeasurement
+    from starfusion.fusion.measurements.zenith_fix import FixMeasurement, predicted_fix_sigma_h
+    from starfusion.fusion.online import OnlineEstimator
 
     log, t, obs = flight
-    est = StarInertialEstimator(FusionConfig(), log.imu, NOMINAL_BODY_R_CAM, baro=baro_heights(log))
+    est = OnlineEstimator(FusionConfig(), log.imu, NOMINAL_BODY_R_CAM, baro=baro_heights(log))
     first = next(i for i, o in enumerate(obs) if o is not None)
-    assert est.initialise(int(t[first]), obs[first])
+    assert est.initialise(int(t[first]), obs[first], first)
     for i in range(first + 1, first + 40):
         est.step(int(t[i]), obs[i], i, None)
-    k = len(est.t) - 1
-    R = est.current["pose"].rotation().matrix()
-    E = _enu_basis(np.asarray(est.current["pose"].translation()))[:, :2]
+    k = len(est.graph) - 1
+    state = est.graph.states[-1]
+    R = state.ecef_R_body
+    lat, lon, _ = earth.geodetic_from_ecef(state.position_ecef_m)
+    E = earth.ecef_R_enu(float(lat), float(lon))[:, :2]
+    joint = est.backend.joint_marginal([X(k), V(k), B(k), M(k)])
     rng = np.random.default_rng(3)
 
     def sigma(E_h, J):
-        fm = _FixMeasurement(np.zeros(3), E_h, J, np.zeros(3), np.zeros(6), np.eye(3), 1.0)
-        return est._predicted_fix_sigma_h(fm, R)
+        return predicted_fix_sigma_h(FixMeasurement(np.zeros(3), E_h, J, np.zeros(3), np.zeros(6), np.eye(3), 1.0), R, joint)
 
-    # position alone: the horizontal position sigma the gate had before
-    assert sigma(E, np.zeros((2, 12))) == pytest.approx(est._last_sigma_h, rel=1e-6)
+    # position alone: the horizontal position sigma (east and north together) of the state
+    ce = E.T @ state.cov_position_ecef_m2 @ E
+    assert sigma(E, np.zeros((2, 12))) == pytest.approx(math.sqrt(np.trace(ce)), rel=1e-6)
     none = np.zeros((3, 2))
     for cols, key, block in ((slice(0, 3), V(k), slice(0, 3)), (slice(3, 9), B(k), slice(0, 6)),
                              (slice(9, 12), M(k), slice(0, 3))):
         J = np.zeros((2, 12))
         J[:, cols] = rng.normal(size=(2, cols.stop - cols.start)) * 3e4
-        cov = np.asarray(est.isam.marginalCovariance(key))[block, block]
+        cov = est.backend.marginal(key)[block, block]
         A = J[:, cols]
         assert sigma(none, J) == pytest.approx(math.sqrt(np.trace(A @ cov @ A.T)), rel=1e-6)
-
-
-def test_rate_velocity_variance_matches_monte_carlo():
-    """The fix correction's second-order part d_rate x d_velocity, per axis, against sampling."""
-    from starfusion.fusion.estimator import _rate_velocity_var
-
-    rng = np.random.default_rng(4)
-    A = rng.normal(size=(3, 3))
-    cov_v = A @ A.T * 400.0  # m^2/s^2
-    cov_bg = np.diag([3e-5, 1e-5, 6e-5])  # rad^2/s^2 (body)
-    R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
-    R *= np.sign(np.linalg.det(R))
-    state = np.zeros((18, 18))
-    state[6:9, 6:9], state[12:15, 12:15] = cov_v, cov_bg
-    n = 200_000
-    w = rng.multivariate_normal(np.zeros(3), R @ cov_bg @ R.T, n)
-    v = rng.multivariate_normal(np.zeros(3), cov_v, n)
-    mc = float(np.mean(np.sum(np.cross(w, v) ** 2, axis=1))) / 3.0
-    assert _rate_velocity_var(state, R, np.eye(3), None) == pytest.approx(mc, rel=0.02)
-    assert _rate_velocity_var(None, R, np.eye(3), None) == 0.0
 
 
 def test_consumer_velocity_from_an_unknown_start_is_not_overconfident(tmp_path):
@@ -479,24 +368,23 @@ def test_consumer_velocity_from_an_unknown_start_is_not_overconfident(tmp_path):
     """
     from gtsam.symbol_shorthand import V
 
-    from starfusion.fusion.estimator import StarInertialEstimator
+    from starfusion.fusion.online import OnlineEstimator
 
-    log, t, obs = _flight(tmp_path / "consumer.mcap", 10, imu_grade="consumer_mems")
-    est = StarInertialEstimator(FusionConfig(imu_grade="consumer_mems"), log.imu, NOMINAL_BODY_R_CAM,
-                                baro=baro_heights(log))
+    log, t, obs = modelled_flight(tmp_path / "consumer.mcap", 10, imu_grade="consumer_mems")
+    est = OnlineEstimator(FusionConfig(imu_grade="consumer_mems"), log.imu, NOMINAL_BODY_R_CAM, baro=baro_heights(log))
     first = next(i for i, o in enumerate(obs) if o is not None)
-    assert est.initialise(int(t[first]), obs[first])
+    assert est.initialise(int(t[first]), obs[first], first)
     tr = log.truth
     ratios = []
     for i in range(first + 1, first + 40):
         est.step(int(t[i]), obs[i], i, None)
-        k = len(est.t) - 1
+        k = len(est.graph) - 1
         j = int(np.searchsorted(tr.t_ns, t[i]))
         p = tr.position_ecef_m[j]
         lat, lon, _ = earth.geodetic_from_ecef(p)
         E = earth.ecef_R_enu(float(lat), float(lon))[:, :2]
-        dv = E.T @ (est.current["v"] - tr.velocity_ecef_m_s[j])
-        cov = E.T @ np.asarray(est.isam.marginalCovariance(V(k))) @ E
+        dv = E.T @ (est.graph.states[-1].velocity_ecef_m_s - tr.velocity_ecef_m_s[j])
+        cov = E.T @ est.backend.marginal(V(k)) @ E
         ratios.append(math.sqrt(float(dv @ np.linalg.solve(cov, dv)) / 2.0))
     assert max(ratios) < 4.0, ratios
 
@@ -509,7 +397,7 @@ def test_consumer_online_stays_consistent_after_the_climb_levels_off(tmp_path):
     datasheet bias walk does not allow (``manoeuvre_bias_step_var``). Measured mean NEES over
     160-240 s: 3.5 with the online walk, 7.5 without it (``manoeuvre_bias_walk="off"``).
     """
-    log, t, obs = _flight(tmp_path / "level_off.mcap", 50, imu_grade="consumer_mems")
+    log, t, obs = modelled_flight(tmp_path / "level_off.mcap", 50, imu_grade="consumer_mems")
     res = _run(log, t, obs, cfg=FusionConfig(imu_grade="consumer_mems"), smooth=False)
     traj = res.online
     nees = _horizontal_nees(log, traj)[(traj.t_ns - log.imu.t_ns[0]) / NS >= 160.0]
@@ -530,50 +418,51 @@ def test_smoothing_takes_a_speed_change_out_of_the_fix(tmp_path):
     import gtsam
     from gtsam.symbol_shorthand import V
 
-    from starfusion.fusion.estimator import StarInertialEstimator
+    from starfusion.fusion.fixes import FixBuilder
+    from starfusion.fusion.online import OnlineEstimator
+    from starfusion.strapdown import matrix_from_quat_wxyz
 
-    log, t, obs = _flight(tmp_path / "speed.mcap", 50)
-    est = StarInertialEstimator(FusionConfig(), log.imu, NOMINAL_BODY_R_CAM, baro=baro_heights(log))
+    log, t, obs = modelled_flight(tmp_path / "speed.mcap", 50)
+    est = OnlineEstimator(FusionConfig(), log.imu, NOMINAL_BODY_R_CAM, baro=baro_heights(log))
     first = next(i for i, o in enumerate(obs) if o is not None)
-    assert est.initialise(int(t[first]), obs[first])
+    assert est.initialise(int(t[first]), obs[first], first)
     for i in range(first + 1, len(t)):
         est.step(int(t[i]), obs[i], i, None)
-    tr = log.truth
-    j = np.clip(np.searchsorted(tr.t_ns, np.asarray(est.t)), 0, len(tr.t_ns) - 1)
-    values = est.isam.calculateEstimate()
-    for k in range(len(est.t)):
+    g, tr = est.graph, log.truth
+    j = np.clip(np.searchsorted(tr.t_ns, np.asarray(g.t)), 0, len(tr.t_ns) - 1)
+    values = est.backend.all_values()
+    for k in range(len(g)):
         values.update(V(k), tr.velocity_ecef_m_s[j[k]])
     speed = np.linalg.norm(tr.velocity_ecef_m_s[j], axis=1)
-    rate = np.gradient(speed, (np.asarray(est.t) - est.t[0]) / NS)
-    online = np.array([est._speed_rate_online.get(k, np.nan) for k in range(len(est.t))])
+    rate = np.gradient(speed, (np.asarray(g.t) - g.t[0]) / NS)
+    online = np.array([g.speed_rate_online.get(k, np.nan) for k in range(len(g))])
     fast, cruise = rate > 0.45, np.isfinite(online) & (np.abs(rate) < 1e-3)
     assert np.mean(np.abs(online[fast] / rate[fast] - 1.0) < 0.1) > 0.8, online[fast]
     assert cruise.sum() > 100 and np.mean(online[cruise] != 0.0) < 0.02
-    k_fast = next(k for k in range(1, len(est.t) - 1) if rate[k] > 0.45 and k in est.frames)
-    k_cruise = next(k for k in range(1, len(est.t) - 1) if abs(rate[k]) < 1e-4 and k in est.frames)
+    k_fast = next(k for k in range(1, len(g) - 1) if rate[k] > 0.45 and k in g.frames)
+    k_cruise = next(k for k in range(1, len(g) - 1) if abs(rate[k]) < 1e-4 and k in g.frames)
     mount = NOMINAL_BODY_R_CAM.T @ np.asarray(tr.metadata["body_R_cam"])
-    from starfusion.strapdown import matrix_from_quat_wxyz
+    constant_speed = FixBuilder(FusionConfig(ablations=Ablations(fix_speed_changes=False)), est.imu, NOMINAL_BODY_R_CAM, g)
 
-    def fix(k, model_speed):
-        est.cfg = dataclasses.replace(est.cfg, fix_speed_changes=model_speed)
+    def fix(k, builder, speed_rates):
         jj = j[k]
         bias = gtsam.imuBias.ConstantBias(tr.accel_bias_m_s2[jj], tr.gyro_bias_rad_s[jj])
-        fm = est._fix_measurement(k, est.frames[k], matrix_from_quat_wxyz(tr.ecef_quat_wxyz_body[jj]),
-                                  tr.position_ecef_m[jj], tr.velocity_ecef_m_s[jj], bias, mount, None, values)
+        fm = builder.measurement(k, g.frames[k], matrix_from_quat_wxyz(tr.ecef_quat_wxyz_body[jj]), tr.position_ecef_m[jj],
+                                 tr.velocity_ecef_m_s[jj], bias, mount, speed_rates)
         return fm, float(np.linalg.norm(fm.E.T @ (fm.p0 - tr.position_ecef_m[jj])))
 
-    est._smooth_pass = 1
-    fm, err = fix(k_fast, True)
-    fm0, err0 = fix(k_fast, False)
+    centred = est.fixes.centred_speed_rates(values)  # the smoother's later passes
+    fm, err = fix(k_fast, est.fixes, centred)
+    fm0, err0 = fix(k_fast, constant_speed, centred)
     assert err0 > 200e3 and err < 0.1 * err0, (err, err0)
-    s = (speed[k_fast + 1] - speed[k_fast - 1]) / ((est.t[k_fast + 1] - est.t[k_fast - 1]) / NS)
+    s = (speed[k_fast + 1] - speed[k_fast - 1]) / ((g.t[k_fast + 1] - g.t[k_fast - 1]) / NS)
     assert fm.var_along == pytest.approx(fm.var_coef * s**2, rel=1e-9) and fm0.var_along == 0.0
     assert float(fm.along_en @ fm.cov_en_m2 @ fm.along_en) == pytest.approx(fm.sigma_h**2 + fm.var_along)
-    cruise, _ = fix(k_cruise, True)
+    cruise, _ = fix(k_cruise, est.fixes, centred)
     assert cruise.var_along == 0.0
-    est._smooth_pass = 0  # the first pass starts from the online estimates: their speed changes
-    first_pass = fix(k_fast, True)[0]
-    assert first_pass.var_along == pytest.approx(first_pass.var_coef * est._speed_rate_online[k_fast] ** 2, rel=1e-9)
+    # the first pass starts from the online estimates: their speed changes
+    first_pass = fix(k_fast, est.fixes, est.fixes.online_speed_rates())[0]
+    assert first_pass.var_along == pytest.approx(first_pass.var_coef * g.speed_rate_online[k_fast] ** 2, rel=1e-9)
 
 
 def test_online_relinearisation_uses_only_past_data(flight):
@@ -581,7 +470,7 @@ def test_online_relinearisation_uses_only_past_data(flight):
     time are the same whether or not the frames after it exist (nothing from the future), and the
     estimate stays as good as without it."""
     log, t, obs = flight
-    cfg = FusionConfig(online_relinearise_s=60.0)
+    cfg = FusionConfig(ablations=Ablations(online_relinearise_s=60.0))
     full = _run(log, t, obs, cfg=cfg, smooth=False)
     assert full.online_relinearisations == 2  # 60 and 120 s after the start (the flight ends before 240 s)
     cut = int(t[0]) + 150 * NS
@@ -589,7 +478,7 @@ def test_online_relinearisation_uses_only_past_data(flight):
     upto = full.online.t_ns <= cut
     np.testing.assert_array_equal(part.online.t_ns[:upto.sum()], full.online.t_ns[upto])
     np.testing.assert_allclose(part.online.position_ecef_m[:upto.sum()], full.online.position_ecef_m[upto], rtol=0, atol=1e-6)
-    off = _run(log, t, obs, cfg=FusionConfig(online_relinearise_s=0.0), smooth=False)
+    off = _run(log, t, obs, cfg=FusionConfig(ablations=Ablations(online_relinearise_s=0.0)), smooth=False)
     assert off.online_relinearisations == 0
     late = (full.online.t_ns - full.online.t_ns[0]) > 150 * NS
     assert np.sqrt(np.mean(_horizontal_error_m(log, full.online)[late] ** 2)) < \
@@ -616,35 +505,16 @@ def test_online_estimate_is_the_batch_over_the_data_so_far(flight, clean):
         assert float(d_en @ np.linalg.solve(cov_en, d_en)) < 0.02**2  # within 2 % of its sigma (measured 0.5 %)
 
 
-@pytest.mark.parametrize("every_s, expected_s", [
-    (2.0, [*range(2, 121, 2), 240, 480, 960, 1920, 3840]),  # the default: every 2 s for 120 s, then doublings
-    (60.0, [60, 120, 240, 480, 960, 1920, 3840]),
-    (300.0, [300, 600, 1200, 2400, 4800]),  # past the dense phase: doublings from the first
-])
-def test_online_resolve_schedule(every_s, expected_s):
-    from starfusion.fusion.estimator import StarInertialEstimator
-
-    est = StarInertialEstimator.__new__(StarInertialEstimator)  # the schedule only needs the config
-    est.cfg = FusionConfig(online_relinearise_s=every_s)
-    est._next_relinearise_s = est.cfg.online_relinearise_s
-    ran = []
-    for elapsed_s in range(0, 5000):  # 1 s keyframes
-        if elapsed_s >= est._next_relinearise_s:
-            ran.append(elapsed_s)
-            est._next_relinearise_s = est._next_resolve_s(elapsed_s)
-    assert ran == expected_s
-
-
 def test_online_resolve_failure_is_a_warning_not_the_end(flight, monkeypatch):
     """GTSAM throwing inside the online re-solve: a warning, iSAM2 goes on as it was, the flight is estimated to its end."""
-    from starfusion.fusion.estimator import StarInertialEstimator
+    import starfusion.fusion.online as online
 
-    def boom(self, graph, values, iterations=3, label=""):
+    def boom(graph, values, n_keyframes, warn, label=""):
         raise RuntimeError("Indeterminant linear system detected")
 
-    monkeypatch.setattr(StarInertialEstimator, "_gauss_newton", boom)
+    monkeypatch.setattr(online, "gauss_newton", boom)
     log, t, obs = flight
     with pytest.warns(UserWarning, match="online re-solve at t=.* failed.*goes on as it was"):
-        res = _run(log, t, obs, cfg=FusionConfig(online_relinearise_s=60.0), smooth=False)
+        res = _run(log, t, obs, cfg=FusionConfig(ablations=Ablations(online_relinearise_s=60.0)), smooth=False)
     assert res.online_relinearisations == 0
     assert res.online.t_ns[-1] >= t[-10]  # not cut short at the first re-solve

@@ -44,7 +44,7 @@ def test_run_online_with_fixed_lag_and_gnss_start(rendered, capsys):
     d, path = rendered
     out = d / "online.mcap"
     assert main(["run", str(path), "-o", str(out), "--fixed-lag-s", "10", "--start-from-gnss",
-                 "--bias-model", "gauss_markov", "--gyro-calibration", "on", "--vehicle-accel-sigma", "0.01",
+                 "--bias-model", "gauss_markov", "--gyro-calibration", "on", "--vehicle-accel-sigma-m-s2", "0.01",
                  "--no-estimate-vehicle-accel", "--no-star-flow", "--no-star-trails", "--manoeuvre-bias-walk", "off"]) == 0
     log = read_flight_log(out)
     assert set(log.trajectories) == {"online"}
@@ -75,9 +75,9 @@ def test_smooth_refuses_a_log_without_frames(tmp_path, capsys):
 
 
 def _interrupt_at_step(monkeypatch, n: int, action):
-    from starfusion.fusion.estimator import StarInertialEstimator
+    from starfusion.fusion.online import OnlineEstimator
 
-    real_step = StarInertialEstimator.step
+    real_step = OnlineEstimator.step
     calls = {"n": 0}
 
     def step(self, *a, **kw):
@@ -86,7 +86,7 @@ def _interrupt_at_step(monkeypatch, n: int, action):
             action()
         return real_step(self, *a, **kw)
 
-    monkeypatch.setattr(StarInertialEstimator, "step", step)
+    monkeypatch.setattr(OnlineEstimator, "step", step)
 
 
 @pytest.mark.parametrize("how", ["sigint", "sigterm"])

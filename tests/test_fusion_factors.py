@@ -10,8 +10,11 @@ import pytest
 from gtsam.symbol_shorthand import B, G, M, V, X, Z
 
 from starfusion import earth
-from starfusion.fusion import factors
-from starfusion.fusion.estimator import ImuNoise, _ImuCursor, _imu_params, predict_state
+from starfusion.fusion.factors.baro_height import baro_height
+from starfusion.fusion.factors.camera_attitude import camera_attitude
+from starfusion.fusion.factors.imu_link import gravity_link
+from starfusion.fusion.factors.zenith_fix import linearised_fix, linearised_zenith_change
+from starfusion.fusion.preintegration import ImuCursor, ImuNoise, imu_params, predict_state
 
 
 def _numeric_jacobians(factor, values: gtsam.Values, keys, eps=1e-6):
@@ -70,7 +73,7 @@ def test_gravity_link_jacobian_matches_numerical(pose):
     vals.insert(X(0), pose)
     g = earth.normal_gravitation_ecef_m_s2(np.asarray(pose.translation()))
     vals.insert(G(0), g + 1e-4)
-    f = factors.gravity_link(X(0), G(0), 1.0)
+    f = gravity_link(X(0), G(0), 1.0)
     Jn = _numeric_jacobians(f, vals, [X(0), G(0)], eps=1.0)  # metres: the gradient is ~1.5e-6 /s^2
     A = _analytic(f, vals)
     # point-mass gradient vs the exact field (J2): within 3 % of the 1.5e-6 /s^2 scale
@@ -85,7 +88,7 @@ def test_camera_attitude_jacobian_matches_numerical(pose):
     R_bc0 = gtsam.Rot3.Expmap(rng.standard_normal(3)).matrix()
     Mr = gtsam.Rot3.Expmap(np.radians([0.1, -0.05, 0.2]))
     meas = pose.rotation().matrix() @ R_bc0 @ Mr.matrix() @ gtsam.Rot3.Expmap([1e-3, -2e-3, 5e-4]).matrix()
-    f = factors.camera_attitude(X(0), M(0), meas, R_bc0, gtsam.noiseModel.Isotropic.Sigma(3, 1.0))
+    f = camera_attitude(X(0), M(0), meas, R_bc0, gtsam.noiseModel.Isotropic.Sigma(3, 1.0))
     vals = gtsam.Values()
     vals.insert(X(0), pose)
     vals.insert(M(0), Mr)
@@ -101,7 +104,7 @@ def test_baro_height_jacobian_and_value(pose):
     vals = gtsam.Values()
     vals.insert(X(0), pose)
     vals.insert(Z(0), np.array([12.0]))
-    f = factors.baro_height(X(0), Z(0), 1212.0, 1.0)
+    f = baro_height(X(0), Z(0), 1212.0, 1.0)
     np.testing.assert_allclose(f.unwhitenedError(vals), [0.0], atol=1e-6)  # 1200 m + 12 m offset = 1212 m
     Jn = _numeric_jacobians(f, vals, [X(0), Z(0)], eps=1e-3)
     A = _analytic(f, vals)
@@ -111,7 +114,7 @@ def test_baro_height_jacobian_and_value(pose):
 
 def test_zenith_change_is_the_difference_of_two_fixes(pose):
     """Transport-rate factor: value and Jacobians against numerical ones, and = fix(j) - fix(i) residuals."""
-    from starfusion.fusion.estimator import _FixMeasurement
+    from starfusion.fusion.measurements.zenith_fix import FixMeasurement
 
     rng = np.random.default_rng(5)
     E = earth.ecef_R_enu(47.3, 8.5)[:, :2]
@@ -122,14 +125,14 @@ def test_zenith_change_is_the_difference_of_two_fixes(pose):
         J = rng.standard_normal((2, 12)) * np.r_[np.full(3, 2.0), np.full(6, 6e5), np.full(3, 6e6)]
         v0, b0 = rng.standard_normal(3) * 50, rng.standard_normal(6) * 1e-3
         M0 = gtsam.Rot3.Expmap(rng.standard_normal(3) * 1e-3).matrix()
-        fixes.append(_FixMeasurement(np.asarray(ps.translation()) + rng.standard_normal(3) * 100, E, J, v0, b0, M0, 50.0))
+        fixes.append(FixMeasurement(np.asarray(ps.translation()) + rng.standard_normal(3) * 100, E, J, v0, b0, M0, 50.0))
         vals.insert(X(n), ps)
         vals.insert(V(n), v0 + rng.standard_normal(3))
         vals.insert(B(n), gtsam.imuBias.ConstantBias(b0[:3] + 1e-4, b0[3:] - 1e-5))
         vals.insert(M(n), gtsam.Rot3(M0 @ gtsam.Rot3.Expmap([2e-5, -1e-5, 3e-5]).matrix()))
     noise = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
-    f = factors.linearised_zenith_change((X(0), V(0), B(0), M(0)), (X(1), V(1), B(1), M(1)), fixes[0], fixes[1], E, noise)
-    single = [factors.linearised_fix(X(n), V(n), B(n), M(n), fm.p0, E, fm.J, fm.v0, fm.b0, fm.M0, noise)
+    f = linearised_zenith_change((X(0), V(0), B(0), M(0)), (X(1), V(1), B(1), M(1)), fixes[0], fixes[1], E, noise)
+    single = [linearised_fix(X(n), V(n), B(n), M(n), fm.p0, E, fm.J, fm.v0, fm.b0, fm.M0, noise)
               for n, fm in enumerate(fixes)]
     np.testing.assert_allclose(f.unwhitenedError(vals), single[1].unwhitenedError(vals) - single[0].unwhitenedError(vals),
                                atol=1e-6)
@@ -143,14 +146,14 @@ def test_zenith_change_is_the_difference_of_two_fixes(pose):
 
 def _coast(truth, imu, n_s: int, position_dependent: bool) -> float:
     """Dead-reckon n_s seconds through the graph's IMU factors from the true state; horizontal error (m)."""
-    params = _imu_params(ImuNoise.from_grade("navigation"))
+    params = imu_params(ImuNoise.from_grade("navigation"))
     t0 = int(truth.t_ns[0])
     R0 = truth.ecef_R_body[0]
     pose = gtsam.Pose3(gtsam.Rot3(R0), truth.position_ecef_m[0])
     v = truth.velocity_ecef_m_s[0].copy()
     bias = gtsam.imuBias.ConstantBias()
     g_fixed = earth.normal_gravitation_ecef_m_s2(truth.position_ecef_m[0])
-    cursor = _ImuCursor(imu.t_ns, imu.accel_body_m_s2, imu.gyro_body_rad_s, 0.05, print)
+    cursor = ImuCursor(imu.t_ns, imu.accel_body_m_s2, imu.gyro_body_rad_s, 0.05, [].append)
     for k in range(n_s):
         pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
         cursor.integrate(pim, t0 + k * 1_000_000_000, t0 + (k + 1) * 1_000_000_000)
@@ -184,7 +187,7 @@ def test_earth_fixed_imu_factor_physics(tmp_path):
 
 def test_gravity_vector_factor_applies_centrifugal_and_coriolis():
     """A body at rest on the rotating Earth: zero residual with G = gravitation (not gravity)."""
-    params = _imu_params(ImuNoise.from_grade("tactical"))
+    params = imu_params(ImuNoise.from_grade("tactical"))
     p = earth.ecef_from_geodetic(47.0, 8.0, 500.0)
     R = earth.ecef_R_ned(47.0, 8.0)  # body = NED axes, at rest
     g = earth.normal_gravity_ecef_m_s2(p)
@@ -259,7 +262,7 @@ def test_manoeuvre_bias_step_adds_up_to_the_scale_factor_step():
     """A climb levelling off over 10 intervals takes 1.2 m/s^2 off the forward specific force: the
     scale factor's effective-bias step is s x 1.2 m/s^2, and the walk's shares must add up to it
     (one step of s^2 df^2 per interval adds up to a tenth of it), and as much again on the way back."""
-    from starfusion.fusion.preintegration import MANOEUVRE_DEADBAND_M_S2, _interval_params, manoeuvre_bias_step_var
+    from starfusion.fusion.preintegration import MANOEUVRE_DEADBAND_M_S2, interval_params, manoeuvre_bias_step_var
 
     noise = ImuNoise.from_grade("consumer_mems")
     s = noise.accel_scale_factor
@@ -289,8 +292,8 @@ def test_manoeuvre_bias_step_adds_up_to_the_scale_factor_step():
     cross, _ = manoeuvre_bias_step_var(noise, ref + [0.5, 0, 0], ref - [0.5, 0, 0], ref)
     assert cross[0] == pytest.approx((s * 1.0) ** 2)
     # the interval's bias walk carries it; steady flight keeps the datasheet walk
-    base = _imu_params(noise)
-    p = _interval_params(noise, base, 0.0, 0.0, out / 10, 1.0)
+    base = imu_params(noise)
+    p = interval_params(noise, base, 0.0, 0.0, out / 10, 1.0)
     datasheet = np.diag(base.getBiasAccCovariance())
     assert np.diag(p.getBiasAccCovariance())[0] == pytest.approx(datasheet[0] + out[0] / 10)
-    assert _interval_params(noise, base, 0.0, 0.0, np.zeros(3), 1.0) is base
+    assert interval_params(noise, base, 0.0, 0.0, np.zeros(3), 1.0) is base

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from starfusion.fusion.star_flow import star_flow
+from starfusion.fusion.measurements.star_flow import star_flow
 from starfusion.sim import asi178mm_16mm_camera
 from starfusion.stars import StarList
 from starfusion.strapdown import so3_exp, so3_log

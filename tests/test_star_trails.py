@@ -9,7 +9,7 @@ import pytest
 
 from starfusion import earth
 from starfusion.detect import detect_stars
-from starfusion.fusion.star_trails import TrailMoments, fit_trail_rate, trail_design, trail_rate
+from starfusion.fusion.measurements.star_trail import TrailMoments, fit_trail_rate, trail_design, trail_rate
 from starfusion.sim.simulate import camera_for
 from starfusion.sim.sky import SkyScene, enu_R_cam_from, render_frame
 

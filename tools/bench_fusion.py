@@ -36,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from starfusion import earth  # noqa: E402
 from starfusion.flightlog import read_flight_log  # noqa: E402
-from starfusion.fusion import FrameObservation, FusionConfig, run_fusion  # noqa: E402
+from starfusion.fusion import Ablations, FrameObservation, FusionConfig, run_fusion  # noqa: E402
 from starfusion.fusion.flightlog_fusion import baro_heights  # noqa: E402
 from starfusion.fusion.plate_model import PlateModel, modelled_observations  # noqa: E402
 from starfusion.sim.imu import NOMINAL_BODY_R_CAM  # noqa: E402
@@ -167,7 +167,7 @@ def scenario_30min(tmp, grade, seed, minutes, args):
           f"{est_rt:.0f}x real time (aim >= 20x); batch smoothing {res.timing_s['smooth_s']:.1f} s; wall {wall:.0f} s")
     # the previous start (a 30 km prior, the first online re-solve at 120 s) in the same run: its
     # online accuracy and speed beside today's (docs/fusion.md "The first two minutes")
-    prev = fuse(log, stamps, obs, FusionConfig(imu_grade=grade, online_relinearise_s=120.0,
+    prev = fuse(log, stamps, obs, FusionConfig(imu_grade=grade, ablations=Ablations(online_relinearise_s=120.0),
                                                initial_position_sigma_m=30e3), smooth=False)
     report_fusion("previous start (30 km, 120 s)", log, prev)
     print(f"  online speed {est_rt:.0f}x real time; with the previous start "
@@ -202,16 +202,16 @@ def scenario_30min(tmp, grade, seed, minutes, args):
         cal = "off" if FusionConfig(imu_grade=grade).calibrates_gyro else "on"
         r = fuse(log, stamps, obs, FusionConfig(imu_grade=grade, gyro_calibration=cal))
         report_fusion(f"gyro calibration {cal}", log, r)
-        # ablation of the fix's body rate from the plates either side (estimator._plate_rate)
-        r = fuse(log, stamps, obs, FusionConfig(imu_grade=grade, fix_rate="gyro"))
+        # ablation of the fix's body rate from the plates either side (measurements.plate_rate)
+        r = fuse(log, stamps, obs, FusionConfig(imu_grade=grade, ablations=Ablations(fix_rate="gyro")))
         report_fusion("fix rate from the gyro", log, r)
-        # ablation of the smoother's speed changes in the fix (estimator._speed_change)
-        r = fuse(log, stamps, obs, FusionConfig(imu_grade=grade, fix_speed_changes=False))
+        # ablation of the smoother's speed changes in the fix (measurements.speed_change)
+        r = fuse(log, stamps, obs, FusionConfig(imu_grade=grade, ablations=Ablations(fix_speed_changes=False)))
         report_fusion("constant speed in every fix", log, r)
     if args.ablation and grade == "tactical":
-        tr = FusionConfig(imu_grade=grade, use_fixes=False, use_transport_rate=True)
+        tr = FusionConfig(imu_grade=grade, ablations=Ablations(use_fixes=False, use_transport_rate=True))
         for label, cfg, gnss in [("loose (fix factors only)", FusionConfig(imu_grade=grade, coupling="loose"), False),
-                                 ("tight, no fix factors", FusionConfig(imu_grade=grade, use_fixes=False), False),
+                                 ("tight, no fix factors", FusionConfig(imu_grade=grade, ablations=Ablations(use_fixes=False)), False),
                                  ("tight, transport rate, no fixes", tr, False),
                                  ("same, known start", tr, True)]:
             r = fuse(log, stamps, obs, cfg, from_gnss=gnss)

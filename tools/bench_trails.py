@@ -6,7 +6,7 @@ Full-resolution frames of the simulator's camera (ASI178, 16 mm, 31"/px, PSF sig
 1. The trail length of each of the brightest unsaturated stars from its second moments
    (along minus across the trail, so the PSF cancels: L^2 / 12) at its true mid-exposure
    position (the best case); the rate is L / (f T).
-2. The estimator's fit (starfusion/fusion/star_trails.py): the detector's stars (a long trail
+2. The estimator's fit (starfusion/fusion/measurements/star_trail.py): the detector's stars (a long trail
    is found as several peaks, merged), the camera's 3-axis rate fitted to all their moments
    from a tactical gyro's rate; its error against the truth and against its own covariance.
 
@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 
 from starfusion import earth  # noqa: E402
 from starfusion.detect import detect_stars  # noqa: E402
-from starfusion.fusion.star_trails import MIN_TRAIL_PX, second_moments, trail_rate, window_half_px  # noqa: E402
+from starfusion.fusion.measurements.star_trail import MIN_TRAIL_PX, second_moments, trail_rate, window_half_px  # noqa: E402
 from starfusion.fusion.plate_model import PlateModel  # noqa: E402
 from starfusion.sim.imu import imu_grade  # noqa: E402
 from starfusion.sim.simulate import camera_for  # noqa: E402

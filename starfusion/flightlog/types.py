@@ -66,7 +66,7 @@ LOSS_KINDS = frozenset(
 
 @dataclass(frozen=True)
 class FlightLogTopics:
-    """Topic names of a flight log; the defaults are DESIGN.md section 4 (docs/flight_log.md)."""
+    """Topic names of a flight log; the defaults are docs/flight_log.md."""
 
     imu: str = "/imu"
     image: str = "/star_camera/image"

@@ -51,6 +51,7 @@ TRUTH_METADATA = "starfusion.truth"  # metadata record: run-level truth, JSON va
 SOURCE_METADATA = "starfusion.source"  # metadata record: the log an output was made from, and its issues
 _MAX_SOURCE_ISSUES = 50
 ESTIMATORS = ("online", "smoothed")
+FRAME_FORMATS = ("raw", "png")  # sensor_msgs/Image (mono8/mono16) or CompressedImage (png)
 
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 _NS = 1_000_000_000
@@ -183,7 +184,7 @@ class FlightLogWriter:
     ):
         if compression not in _COMPRESSION:
             raise InputError(f"compression {compression!r}: pass one of {sorted(_COMPRESSION)}")
-        if frame_format not in ("raw", "png"):
+        if frame_format not in FRAME_FORMATS:
             raise InputError(f"frame_format {frame_format!r}: pass 'raw' (sensor_msgs/Image) or 'png' (CompressedImage)")
         if not (max_chunk_duration_s > 0 and chunk_size_bytes > 0):
             raise InputError("chunk_size_bytes and max_chunk_duration_s must be positive")

@@ -9,7 +9,9 @@ import numpy as np
 
 from starfusion import earth
 from starfusion.errors import InputError
-from starfusion.fusion.estimator import FrameObservation, FusionConfig, FusionResult, run_fusion
+from starfusion.fusion.config import FusionConfig
+from starfusion.fusion.pipeline import run_fusion
+from starfusion.fusion.types import FrameObservation, FusionResult, KnownState
 
 RESULT_METADATA = "starfusion_fusion.result"  # metadata record written when the run ends
 
@@ -29,8 +31,6 @@ def baro_heights(log) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
 
 def known_start_from_gnss(log, position_sigma_m: float = 10.0, velocity_sigma_m_s: float = 0.5):
     """The start state from /gps/fix (the last GNSS solution before it was lost): position and a differenced velocity."""
-    from starfusion.fusion.estimator import KnownState
-
     g = log.gnss
     if len(g) < 3:
         raise InputError("--start-from-gnss: the log has fewer than 3 /gps/fix samples")
@@ -94,7 +94,7 @@ def fuse_flight_log(log, config: FusionConfig = FusionConfig(), *, smooth: bool 
         return FrameObservation(int(frame.t_ns), fix.ecef_R_cam, fix.attitude_cov_cam_rad2, exposure, fix.stars_matched)
 
     def flow(i_prev: int, i: int, prev_R_cur_pred: np.ndarray):
-        from starfusion.fusion.star_flow import star_flow
+        from starfusion.fusion.measurements.star_flow import star_flow
 
         a, b = fixes[i_prev], fixes[i]
         if a is None or b is None or a.stars is None or b.stars is None:
@@ -102,7 +102,7 @@ def fuse_flight_log(log, config: FusionConfig = FusionConfig(), *, smooth: bool 
         return star_flow(a.stars, b.stars, camera, prev_R_cur_pred)
 
     def trail(i: int, guess):
-        from starfusion.fusion.star_trails import trail_rate
+        from starfusion.fusion.measurements.star_trail import trail_rate
 
         frame, fix = last_frame.get(i), fixes[i]
         if frame is None or fix is None or fix.stars is None:
@@ -135,13 +135,11 @@ class FusionOutput:
 
     def __init__(self, path, *, source: str = "", config: FusionConfig | None = None,
                  estimators: tuple[str, ...] = ("online", "smoothed"), source_log=None):
-        from dataclasses import asdict
-
         from starfusion.flightlog.writer import FlightLogWriter
 
         meta = {"source_log": str(source)}
         if config is not None:
-            meta.update({f"config.{k}": str(v) for k, v in asdict(config).items()})
+            meta.update(config.as_metadata())
         self.estimators = estimators
         self.written: dict[str, int] = {name: 0 for name in estimators}
         self._out = FlightLogWriter(path, metadata={"starfusion_fusion": meta}, max_chunk_duration_s=1.0)

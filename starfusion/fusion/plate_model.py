@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from starfusion.fusion.estimator import FrameObservation
+from starfusion.fusion.types import FrameObservation
 from starfusion.strapdown import matrix_from_quat_wxyz, so3_exp
 
 ARCSEC = np.pi / 180 / 3600

@@ -110,7 +110,7 @@ def gauss_markov_pull_scale(dt_s: float, tau_s: float, first: bool = False) -> f
     return math.sqrt(1.0 + phi) if first else math.sqrt((1.0 + phi) / (1.0 - phi))
 
 
-def _imu_params(noise: ImuNoise) -> gtsam.PreintegrationCombinedParams:
+def imu_params(noise: ImuNoise) -> gtsam.PreintegrationCombinedParams:
     p = gtsam.PreintegrationCombinedParams(np.zeros(3))  # gravitation comes from the G variables
     p.setAccelerometerCovariance(np.eye(3) * noise.accel_noise_m_s2_rt_hz**2)
     p.setGyroscopeCovariance(np.eye(3) * noise.gyro_noise_rad_s_rt_hz**2)
@@ -146,7 +146,7 @@ def manoeuvre_bias_step_var(noise: ImuNoise, f_prev_body: np.ndarray, f_body: np
     return np.where(moved, noise.accel_scale_factor**2 * share, 0.0), np.where(moved, f, f_prev)
 
 
-def _interval_params(noise: ImuNoise, base: gtsam.PreintegrationCombinedParams, f_dev_m_s2: float,
+def interval_params(noise: ImuNoise, base: gtsam.PreintegrationCombinedParams, f_dev_m_s2: float,
                      rate_rad_s: float, bias_step_var: np.ndarray | None = None,
                      dt_s: float = 1.0) -> gtsam.PreintegrationCombinedParams:
     """Preintegration noise for one interval: white noise plus scale-factor/misalignment error of this manoeuvre.
@@ -163,14 +163,14 @@ def _interval_params(noise: ImuNoise, base: gtsam.PreintegrationCombinedParams, 
             noise.gyro_scale_error * rate_rad_s < 0.2 * noise.gyro_noise_rad_s_rt_hz and \
             np.all(extra_walk < 0.04 * base_walk):
         return base
-    p = _imu_params(noise)
+    p = imu_params(noise)
     p.setAccelerometerCovariance(np.eye(3) * (noise.accel_noise_m_s2_rt_hz**2 + (noise.accel_scale_error * f_dev_m_s2) ** 2))
     p.setGyroscopeCovariance(np.eye(3) * (noise.gyro_noise_rad_s_rt_hz**2 + (noise.gyro_scale_error * rate_rad_s) ** 2))
     p.setBiasAccCovariance(np.diag(base_walk + extra_walk))
     return p
 
 
-class _ImuCursor:
+class ImuCursor:
     """Walks the IMU stream, integrating into a preintegration object between keyframe times."""
 
     def __init__(self, t_ns: np.ndarray, accel: np.ndarray, gyro: np.ndarray, max_gap_s: float, warn: Callable[[str], None]):

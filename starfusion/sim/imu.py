@@ -28,7 +28,7 @@ Sensor model per triad (accelerometer, gyro), per sample k:
   ARW/VRW of the grade);
 - vibration (optional): sinusoids plus band-limited Gaussian noise, additive.
 
-Grades are DESIGN.md section 6, 1-sigma. The table has no gyro scale factor;
+Grades are docs/sensors.md, 1-sigma. The table has no gyro scale factor;
 ``gyro_scale_factor_ppm`` uses typical datasheet values (marked below).
 
 Camera mount: ``NOMINAL_BODY_R_CAM`` points the camera up out of the top of
@@ -181,6 +181,8 @@ IDEAL_GRADE = ImuGrade(
     bias_correlation_time_s=1.0,
     axis_misalignment_deg=0.0,
 )
+# what the simulator can fly with: the datasheet grades and the error-free one
+SIMULATED_IMU_GRADES = (*IMU_GRADES, IDEAL_GRADE.name)
 
 
 def imu_grade(grade: str | ImuGrade) -> ImuGrade:

@@ -29,9 +29,12 @@ from starfusion.timeutil import NS_PER_S
 Progress = Callable[[str], None]
 
 
+BINNINGS = (1, 2)  # the star camera read out at full resolution or 2x2 binned
+
+
 @dataclass(frozen=True)
 class SimulationConfig:
-    """What to fly and how the sensors behave (DESIGN.md section 6 defaults).
+    """What to fly and how the sensors behave (docs/sensors.md defaults).
 
     frame_rate_hz 0 writes no frames (IMU/GNSS only). cloud_gaps: (start_s,
     duration_s) windows with overcast (stars hidden). clock_offset_s and
@@ -91,8 +94,8 @@ class SimulationConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise InputError(f"{name}={v}: pass a finite number >= 0")
-        if self.binning not in (1, 2):
-            raise InputError(f"binning={self.binning}: pass 1 or 2")
+        if self.binning not in BINNINGS:
+            raise InputError(f"binning={self.binning}: pass one of {', '.join(map(str, BINNINGS))}")
         for start, dur in self.cloud_gaps:
             if not (start >= 0 and dur > 0):
                 raise InputError(f"cloud gap ({start}, {dur}): pass start_s >= 0 and duration_s > 0")

@@ -1,0 +1,130 @@
+"""The online estimator's solver behind one small interface: full iSAM2, or gtsam's fixed-lag smoother.
+
+Custom (Python) factors enter either frozen at the solver's own linearisation
+point (``fusion.frozen``): evaluated inside iSAM2 each would copy the whole
+graph's Values, O(states) per step.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, M, V, X
+
+from starfusion.fusion.config import ISAM2_RELINEARIZE_SKIP, ISAM2_RELINEARIZE_THRESHOLD, ISAM2_WILDFIRE_THRESHOLD
+from starfusion.fusion.frozen import FrozenFactors
+from starfusion.timeutil import NS_PER_S
+
+
+def isam2_params() -> gtsam.ISAM2Params:
+    params = gtsam.ISAM2Params()
+    params.setFactorization("QR")  # Cholesky throws on this badly scaled problem (gtsam 4.3)
+    # Thresholds are on raw tangent deltas (rad, m, m/s): only km-scale moves of
+    # an ECEF position need relinearising these smooth factors (it was O(n) per step).
+    params.relinearizeSkip = ISAM2_RELINEARIZE_SKIP
+    params.setRelinearizeThreshold(ISAM2_RELINEARIZE_THRESHOLD)
+    # The online estimate is the newest state, which every update re-eliminates. Back-substitution
+    # into older states ("wildfire") would touch the whole track each step (each fix moves it a
+    # little): O(n) per step, measured 2.6x the cost of a 40-min flight. Older states keep the
+    # value they had when they were newest (their relinearisation is left to the smoother);
+    # measured: the same online and smoothed accuracy on the tuning flights.
+    params.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(ISAM2_WILDFIRE_THRESHOLD))
+    return params
+
+
+class Isam2Backend:
+    """Full iSAM2 over every keyframe so far."""
+
+    restartable = True  # the online re-solve can start a new one from a batch estimate
+
+    def __init__(self) -> None:
+        self._isam = gtsam.ISAM2(isam2_params())
+        self._frozen = FrozenFactors()
+
+    def add(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamps: dict[int, int],
+            last: list[int] | None = None) -> None:
+        """New factors and states (stamps: key -> ns; last: keys to eliminate last instead of iSAM2's default)."""
+        self._frozen.update(self._update, self._isam.getLinearizationPoint, graph, values, stamps, last)
+
+    def _update(self, graph, values, stamps, remove, last=None) -> tuple[list[int], list[int]]:
+        # last: refrozen factors are on old states, which would otherwise go to the top of the
+        # Bayes tree, and every later step would re-eliminate down to them (measured: the
+        # consumer flight's online run 5x slower)
+        if last:
+            groups = gtsam.KeyGroupMap()
+            for key in last:
+                groups.insert2(key, 1)
+            result = self._isam.update(graph, values, remove, groups)
+        else:
+            result = self._isam.update(graph, values, remove)
+        return list(result.getNewFactorsIndices()), list(result.getMarkedKeys())
+
+    def estimate(self, k: int):
+        """Pose, velocity, bias, mount (matrix) and the pose's marginal (6x6, body tangent) of keyframe k."""
+        isam = self._isam
+        return (isam.calculateEstimatePose3(X(k)), np.asarray(isam.calculateEstimateVector(V(k))),
+                isam.calculateEstimateConstantBias(B(k)), isam.calculateEstimateRot3(M(k)).matrix(),
+                isam.marginalCovariance(X(k)))
+
+    def joint_marginal(self, keys: list[int]) -> np.ndarray:
+        jm = self._isam.jointMarginalCovariance(keys)
+        return np.block([[np.asarray(jm.at(a, b)) for b in keys] for a in keys])
+
+    def marginal(self, key: int) -> np.ndarray:
+        return np.asarray(self._isam.marginalCovariance(key))
+
+    def vector(self, key: int) -> np.ndarray:
+        return self._isam.calculateEstimateVector(key)
+
+    def bias(self, key: int):
+        return self._isam.calculateEstimateConstantBias(key)
+
+    def all_values(self) -> gtsam.Values:
+        """Each state as last solved (older states keep the value they had when newest)."""
+        return self._isam.calculateEstimate()
+
+
+class FixedLagBackend:
+    """gtsam's IncrementalFixedLagSmoother over ``lag_s`` seconds (it orders by time itself)."""
+
+    restartable = False
+
+    def __init__(self, lag_s: float) -> None:
+        self._smoother = gtsam.IncrementalFixedLagSmoother(lag_s, isam2_params())
+        self._frozen = FrozenFactors()
+
+    def add(self, graph, values, stamps, last=None) -> None:
+        self._frozen.update(self._update, self._smoother.getLinearizationPoint, graph, values, stamps, last)
+
+    def _update(self, graph, values, stamps, remove, last=None) -> tuple[list[int], list[int]]:
+        ts = gtsam.FixedLagSmootherKeyTimestampMap()
+        for key, t in stamps.items():
+            ts.insert((key, t / NS_PER_S))
+        self._smoother.update(graph, values, ts, remove)
+        result = self._smoother.getISAM2Result()
+        return list(result.getNewFactorsIndices()), list(result.getMarkedKeys())
+
+    def estimate(self, k: int):
+        sm = self._smoother
+        return (sm.calculateEstimatePose3(X(k)), np.asarray(sm.calculateEstimateVector(V(k))),
+                sm.calculateEstimateConstantBias(B(k)), sm.calculateEstimateRot3(M(k)).matrix(),
+                sm.marginalCovariance(X(k)))
+
+    def joint_marginal(self, keys: list[int]) -> np.ndarray:
+        jm = self._smoother.getISAM2().jointMarginalCovariance(keys)
+        return np.block([[np.asarray(jm.at(a, b)) for b in keys] for a in keys])
+
+    def marginal(self, key: int) -> np.ndarray:
+        return np.asarray(self._smoother.marginalCovariance(key))
+
+    def vector(self, key: int) -> np.ndarray:
+        return self._smoother.calculateEstimateVector(key)
+
+    def bias(self, key: int):
+        return self._smoother.calculateEstimateConstantBias(key)
+
+    def all_values(self) -> None:
+        return None  # old states are marginalised out: start from the online states instead
+
+
+__all__ = ["FixedLagBackend", "Isam2Backend", "isam2_params"]

@@ -1,0 +1,60 @@
+"""The priors of the first keyframe: where the estimate starts and how sure it is."""
+
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+import scipy.linalg
+from gtsam.symbol_shorthand import B, C, M, V, X, Z
+
+from starfusion import earth
+from starfusion.fusion.config import START_ATTITUDE_SIGMA_DEG, START_HEIGHT_SIGMA_M, FusionConfig
+from starfusion.fusion.factors.bias import gauss_markov_pull, is_gauss_markov, turn_on_prior, turn_on_sigmas
+from starfusion.fusion.preintegration import ImuNoise
+
+
+def start_priors(t_ns: int, pose: gtsam.Pose3, v0: np.ndarray, position_sigma_m: float, velocity_sigma_m_s: float,
+                 noise: ImuNoise, config: FusionConfig):
+    """(graph of priors, initial values, key stamps, the priors' joint covariance of pose, velocity, bias, mount).
+
+    Attitude: the plate's, to START_ATTITUDE_SIGMA_DEG (the mount is not known yet).
+    Position: position_sigma_m horizontally, START_HEIGHT_SIGMA_M vertically (the barometer
+    takes it from there). Bias zero +- turn-on; mount identity +- mount_sigma_deg; baro offset
+    0 +- baro_offset_sigma_m. The joint covariance is the first fix's prediction (its gate).
+    """
+    R, p = pose.rotation().matrix(), np.asarray(pose.translation())
+    zero_bias = gtsam.imuBias.ConstantBias()
+    lat, lon, _ = earth.geodetic_from_ecef(p)
+    E = earth.ecef_R_enu(float(lat), float(lon))
+    s, sv = position_sigma_m, velocity_sigma_m_s
+    values = gtsam.Values()
+    graph = gtsam.NonlinearFactorGraph()
+    values.insert(X(0), pose)
+    values.insert(V(0), v0)
+    values.insert(B(0), zero_bias)
+    values.insert(M(0), gtsam.Rot3())
+    values.insert(Z(0), np.zeros(1))
+    cov_t_body = R.T @ E @ np.diag([s**2, s**2, START_HEIGHT_SIGMA_M**2]) @ E.T @ R
+    cov6 = np.zeros((6, 6))
+    cov6[:3, :3] = np.eye(3) * math.radians(START_ATTITUDE_SIGMA_DEG) ** 2  # the plate, before the mount is known
+    cov6[3:, 3:] = cov_t_body
+    graph.add(gtsam.PriorFactorPose3(X(0), pose, gtsam.noiseModel.Gaussian.Covariance(cov6)))
+    graph.add(gtsam.PriorFactorVector(V(0), v0, gtsam.noiseModel.Isotropic.Sigma(3, sv)))
+    stamps = {X(0): t_ns, V(0): t_ns, B(0): t_ns, M(0): t_ns, Z(0): t_ns}
+    if is_gauss_markov(noise):
+        values.insert(C(0), zero_bias)
+        graph.add(turn_on_prior(C(0), noise))
+        graph.add(gauss_markov_pull(0, noise, config.keyframe_interval_s, first=True))
+        stamps[C(0)] = t_ns
+    else:
+        graph.add(turn_on_prior(B(0), noise))
+    graph.add(gtsam.PriorFactorRot3(M(0), gtsam.Rot3(), gtsam.noiseModel.Isotropic.Sigma(3, math.radians(config.mount_sigma_deg))))
+    graph.add(gtsam.PriorFactorVector(Z(0), np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, config.baro_offset_sigma_m)))
+    joint_cov = scipy.linalg.block_diag(cov6, sv**2 * np.eye(3), np.diag(turn_on_sigmas(noise) ** 2),
+                                        math.radians(config.mount_sigma_deg) ** 2 * np.eye(3))
+    return graph, values, stamps, joint_cov
+
+
+__all__ = ["start_priors"]
