@@ -16,6 +16,7 @@ import numpy as np
 
 from starfusion.earth import north_east_error_m
 from starfusion.errors import InputError
+from starfusion.timeutil import NS_PER_S
 
 
 @dataclass(frozen=True)
@@ -87,7 +88,7 @@ def evaluate_track(estimate, truth, *, max_diff_s: float = 0.2) -> Evaluation:
     t_est = estimate.t_ns.astype(np.float64)
     idx = np.clip(np.searchsorted(t_true, t_est), 1, len(t_true) - 1)
     nearest = np.minimum(np.abs(t_true[idx] - t_est), np.abs(t_true[idx - 1] - t_est))
-    inside = (t_est >= t_true[0]) & (t_est <= t_true[-1]) & (nearest <= max_diff_s * 1e9)
+    inside = (t_est >= t_true[0]) & (t_est <= t_true[-1]) & (nearest <= max_diff_s * NS_PER_S)
     lat_t = np.interp(t_est, t_true, truth.latitude_deg)
     lon_t = np.interp(t_est, t_true, _unwrap_deg(truth.longitude_deg))
     alt_t = np.interp(t_est, t_true, truth.altitude_m)
@@ -124,7 +125,7 @@ def plot_evaluation(ev: Evaluation, estimate, truth, out_dir, label: str) -> lis
     t0 = truth.t_ns[0]
     paths = []
     fig, ax = plt.subplots(figsize=(9, 4))
-    ts = (ev.t_ns - t0) / 1e9
+    ts = (ev.t_ns - t0) / NS_PER_S
     ax.plot(ts, np.hypot(ev.north_m, ev.east_m), ".", ms=3, label="horizontal")
     ax.plot(ts, ev.north_m, lw=0.6, label="north")
     ax.plot(ts, ev.east_m, lw=0.6, label="east")

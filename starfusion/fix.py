@@ -36,6 +36,7 @@ from starfusion.errors import InputError
 from starfusion.reduction import ARCSEC_TO_RAD, site_from_icrs_zenith
 from starfusion.solvers.base import PlateSolution, PlateSolver
 from starfusion.stars import StarList
+from starfusion.strapdown import skew, so3_exp
 from starfusion.timeutil import as_utc_ns_array, astropy_time_from_utc_ns
 
 if TYPE_CHECKING:
@@ -307,7 +308,7 @@ def fix_from_plate(
 
     zen_cirs = cirs_R_cam @ up
     # covariance of the zenith direction: attitude (camera frame, right-multiplied) and the vertical
-    ux = np.array([[0.0, -up[2], up[1]], [up[2], 0.0, -up[0]], [-up[1], up[0], 0.0]])
+    ux = skew(up)
     basis = _ne_basis(zen_cirs)
     to_ne = (cirs_R_cam.T @ basis).T * RAD_TO_ARCSEC  # camera-frame small angles -> N/E arcsec
     cov_plate_ne = to_ne @ (ux @ fit.cov[:3, :3] @ ux.T) @ to_ne.T
@@ -363,10 +364,7 @@ def _ecef_attitude(cirs_R_cam: np.ndarray, up_cam: np.ndarray, lat_deg: float, l
     if s < 1e-15:
         return R
     angle = math.atan2(s, float(z_naive @ z_fix))
-    k = axis / s
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    turn = np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
-    return turn @ R
+    return so3_exp(axis / s * angle) @ R
 
 
 def zenith_fix(

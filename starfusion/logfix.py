@@ -17,6 +17,8 @@ import numpy as np
 
 from starfusion.errors import InputError
 from starfusion.fix import FixOptions, ZenithFix, default_solver, zenith_fix
+from starfusion.strapdown import accelerometer_vertical
+from starfusion.timeutil import NS_PER_S
 
 VERTICALS = ("accelerometer", "truth")
 # 1 mg of accelerometer bias tilts the vertical by 206"; the default sigma of an
@@ -48,17 +50,17 @@ def vertical_sigma_arcsec(vertical: str, sigma_up_arcsec: float | None = None) -
 
 
 def accelerometer_up_body(log, t_ns: int, half_window_s: float) -> np.ndarray:
-    """Unit vector opposite to gravity in the body frame: mean specific force over the window."""
+    """Unit vector opposite to gravity in the body frame: the mean specific force over the window
+    (``strapdown.accelerometer_vertical``, no bias or acceleration known)."""
     imu = log.imu
-    lo = np.searchsorted(imu.t_ns, int(t_ns - half_window_s * 1e9))
-    hi = np.searchsorted(imu.t_ns, int(t_ns + half_window_s * 1e9), side="right")
+    lo = np.searchsorted(imu.t_ns, int(t_ns - half_window_s * NS_PER_S))
+    hi = np.searchsorted(imu.t_ns, int(t_ns + half_window_s * NS_PER_S), side="right")
     if hi - lo < 1:
         raise InputError(f"no IMU samples within {half_window_s} s of frame time {t_ns}: the log's /imu has a gap")
-    f = imu.accel_body_m_s2[lo:hi].mean(axis=0)
-    n = float(np.linalg.norm(f))
-    if n < 1.0:
-        raise InputError(f"specific force {n:.2f} m/s^2 near {t_ns}: free fall, or /imu is not in m/s^2")
-    return f / n  # at rest the accelerometer reads +g upward
+    up, g = accelerometer_vertical(imu.accel_body_m_s2[lo:hi].mean(axis=0))
+    if g < 1.0:
+        raise InputError(f"specific force {g:.2f} m/s^2 near {t_ns}: free fall, or /imu is not in m/s^2")
+    return up
 
 
 # The truth is sampled at 10 Hz: a frame farther than this from every sample lies outside the truth.
@@ -71,8 +73,8 @@ def _vertical_cam(log, frame, vertical: str, body_R_cam: np.ndarray) -> np.ndarr
         from starfusion.sim.simulate import truth_at
 
         gap_ns = int(np.min(np.abs(log.truth.t_ns - int(frame.t_ns))))
-        if gap_ns > _TRUTH_MAX_GAP_S * 1e9:
-            raise InputError(f"no /truth/state sample within {_TRUTH_MAX_GAP_S} s of the frame (nearest {gap_ns / 1e9:.1f} s)")
+        if gap_ns > _TRUTH_MAX_GAP_S * NS_PER_S:
+            raise InputError(f"no /truth/state sample within {_TRUTH_MAX_GAP_S} s of the frame (nearest {gap_ns / NS_PER_S:.1f} s)")
         return truth_at(log, frame.t_ns)[3]
     half = 0.5 * (frame.exposure_s if np.isfinite(frame.exposure_s) else 0.5)
     return body_R_cam.T @ accelerometer_up_body(log, frame.t_ns, half)

@@ -518,3 +518,16 @@ def test_online_resolve_failure_is_a_warning_not_the_end(flight, monkeypatch):
         res = _run(log, t, obs, cfg=FusionConfig(ablations=Ablations(online_relinearise_s=60.0)), smooth=False)
     assert res.online_relinearisations == 0
     assert res.online.t_ns[-1] >= t[-10]  # not cut short at the first re-solve
+
+
+def test_fixed_lag_smoother_estimates_the_whole_flight(flight, clean):
+    """The fixed-lag smoother (``fixed_lag_s``) runs to the end: the frozen factors it marginalises are
+    forgotten, not refrozen (it once stopped 10 s in, when its window first slid). Its estimate is the
+    same problem's with less of the past kept: as good as full iSAM2's within its own covariance."""
+    log, t, obs = flight
+    res = _run(log, t, obs, cfg=FusionConfig(fixed_lag_s=10.0), smooth=False)
+    assert not [w for w in res.warnings if "estimator failed" in w]
+    assert len(res.online) == len(clean.online)
+    err = _horizontal_error_m(log, res.online)
+    sig = np.sqrt(np.trace(res.online.cov_position_ecef_m2, axis1=1, axis2=2))
+    assert np.all(np.isfinite(err)) and np.mean(err < 3 * sig) > 0.9

@@ -48,6 +48,8 @@ def test_run_online_with_fixed_lag_and_gnss_start(rendered, capsys):
                  "--no-estimate-vehicle-accel", "--no-star-flow", "--no-star-trails", "--manoeuvre-bias-walk", "off"]) == 0
     log = read_flight_log(out)
     assert set(log.trajectories) == {"online"}
+    # the fixed-lag smoother estimates the whole flight (it once stopped when its window first slid)
+    assert len(log.trajectories["online"]) >= 18, len(log.trajectories["online"])
     cfg = json.loads(log.metadata["starfusion"]["starfusion_fusion"])
     assert cfg["config.use_star_flow"] == "False" and cfg["config.use_star_trails"] == "False"
     assert cfg["config.manoeuvre_bias_walk"] == "off"

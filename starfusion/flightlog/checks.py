@@ -23,7 +23,7 @@ import numpy as np
 
 from starfusion.flightlog.types import LOSS_KINDS, IssueKind, LogIssue
 
-NS_PER_S = 1_000_000_000
+from starfusion.timeutil import NS_PER_S
 # 2000-01-01T00:00:00Z: no star-camera flight log predates it; smaller stamps
 # are a clock counting from boot, not POSIX UTC.
 POSIX_2000_NS = 946_684_800 * NS_PER_S

@@ -27,6 +27,7 @@ import numpy as np
 from mcap.records import Channel, Message, Schema
 
 from starfusion.errors import InputError
+from starfusion.timeutil import NS_PER_S
 from starfusion.flightlog import checks
 from starfusion.flightlog import ros2_schemas as msgs
 from starfusion.flightlog.mcap_scan import ChunkError, Location, McapScanner, read_message, decode_chunk, read_record_at
@@ -47,7 +48,6 @@ from starfusion.flightlog.types import (
 )
 from starfusion.flightlog.writer import TRUTH_METADATA
 
-_NS = 1_000_000_000
 BODY_FRAME = "body"
 
 # role -> message types accepted on its topic
@@ -147,7 +147,7 @@ def _make_decoder(schema: Schema) -> tuple[Callable[[bytes], Any], bool]:
 
 
 def _stamp_ns(header) -> int:
-    return int(header.stamp.sec) * _NS + int(header.stamp.nanosec)
+    return int(header.stamp.sec) * NS_PER_S + int(header.stamp.nanosec)
 
 
 class _BadImage(Exception):

@@ -6,15 +6,14 @@ import numpy as np
 
 from starfusion.flightlog.checks import BARO_MIN_PLAUSIBLE_PA
 from starfusion.flightlog.types import LOSS_KINDS, FlightLog, IssueKind
-from starfusion.timeutil import format_utc_ns
+from starfusion.timeutil import NS_PER_S, format_utc_ns
 
-_NS = 1e9
 
 
 def _rate(n: int, first: int | None, last: int | None) -> str:
     if n < 2 or first is None or last is None or last <= first:
         return "-"
-    return f"{(n - 1) / ((last - first) / _NS):.3g}"
+    return f"{(n - 1) / ((last - first) / NS_PER_S):.3g}"
 
 
 def summarize(log: FlightLog, max_issues: int = 40) -> str:
@@ -24,10 +23,10 @@ def summarize(log: FlightLog, max_issues: int = 40) -> str:
     lasts = [ti.last_t_ns for ti in log.topics.values() if ti.last_t_ns is not None]
     if firsts:
         t0, t1 = min(firsts), max(lasts)
-        lines.append(f"  time {format_utc_ns(t0)} .. {format_utc_ns(t1)} ({(t1 - t0) / _NS:.3f} s, MCAP log times)")
+        lines.append(f"  time {format_utc_ns(t0)} .. {format_utc_ns(t1)} ({(t1 - t0) / NS_PER_S:.3f} s, MCAP log times)")
     lines.append(f"  {'topic':<28} {'type':<34} {'messages':>9} {'rate Hz':>8} {'span s':>9}")
     for ti in log.topics.values():
-        span = "-" if ti.first_t_ns is None else f"{(ti.last_t_ns - ti.first_t_ns) / _NS:.2f}"
+        span = "-" if ti.first_t_ns is None else f"{(ti.last_t_ns - ti.first_t_ns) / NS_PER_S:.2f}"
         lines.append(f"  {ti.topic:<28} {', '.join(ti.schema_names):<34} {ti.message_count:>9} "
                      f"{_rate(ti.message_count, ti.first_t_ns, ti.last_t_ns):>8} {span:>9}")
     lines.append(

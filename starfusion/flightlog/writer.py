@@ -29,6 +29,7 @@ from mcap.writer import Writer as McapWriter
 
 from starfusion import __version__
 from starfusion.errors import InputError
+from starfusion.timeutil import NS_PER_S
 from starfusion.flightlog import ros2_schemas as msgs
 from starfusion.flightlog.mcap_scan import METADATA_CRC_KEY, metadata_crc
 from starfusion.flightlog.types import (
@@ -54,13 +55,12 @@ ESTIMATORS = ("online", "smoothed")
 FRAME_FORMATS = ("raw", "png")  # sensor_msgs/Image (mono8/mono16) or CompressedImage (png)
 
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-_NS = 1_000_000_000
 _INT32_MAX = 2**31 - 1
 
 
 def ros_time(t_ns: int) -> dict[str, int]:
     """int ns since the POSIX epoch -> builtin_interfaces/Time (sec int32, nanosec)."""
-    sec, nanosec = divmod(int(t_ns), _NS)
+    sec, nanosec = divmod(int(t_ns), NS_PER_S)
     if not -(2**31) <= sec <= _INT32_MAX:
         raise InputError(
             f"time {t_ns} ns cannot be stored: ROS 2 builtin_interfaces/Time has int32 seconds "
@@ -206,7 +206,7 @@ class FlightLogWriter:
         self._mcap.start(profile="ros2", library=f"starfusion/{__version__} ({_library_versions()})")
         # mcap has no public "close the chunk now"; without it chunks close on size alone
         self._finalize = getattr(self._mcap, "_Writer__finalize_chunk", None)
-        self._max_chunk_ns = int(max_chunk_duration_s * _NS)
+        self._max_chunk_ns = int(max_chunk_duration_s * NS_PER_S)
         self._chunk_t0: int | None = None
         self._schemas: dict[str, int] = {}
         self._encoders: dict[str, Callable[[Any], bytes]] = {}

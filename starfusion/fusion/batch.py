@@ -23,9 +23,9 @@ from starfusion.fusion.factors.imu_link import imu_factor
 from starfusion.fusion.fixes import FixBuilder, SpeedRate
 from starfusion.fusion.graph import KeyframeGraph
 from starfusion.fusion.imu_model import ImuModel
-from starfusion.fusion.so3 import so3_log
 from starfusion.fusion.types import KeyframeState, Trajectory
 from starfusion.fusion.variance import VarianceComponent, estimate_variance_component
+from starfusion.strapdown import so3_log
 
 
 def rebuilt_graph(graph: KeyframeGraph, fixes: FixBuilder, imu: ImuModel, config: FusionConfig, values: gtsam.Values,

@@ -9,6 +9,8 @@ import numpy as np
 
 from starfusion import earth
 from starfusion.errors import InputError
+from starfusion.strapdown import accelerometer_vertical
+from starfusion.timeutil import NS_PER_S
 from starfusion.fusion.config import FusionConfig
 from starfusion.fusion.pipeline import run_fusion
 from starfusion.fusion.types import FrameObservation, FusionResult, KnownState
@@ -43,7 +45,7 @@ def known_start_from_gnss(log, position_sigma_m: float = 10.0, velocity_sigma_m_
         pos = np.array([np.interp(t_ns, t, p[:, j]) for j in range(3)])
         lo = max(0, int(np.searchsorted(t, t_ns - 5e8)) - 1)
         hi = min(len(t) - 1, int(np.searchsorted(t, t_ns + 5e8)))
-        vel = (p[hi] - p[lo]) / ((t[hi] - t[lo]) / 1e9)
+        vel = (p[hi] - p[lo]) / ((t[hi] - t[lo]) / NS_PER_S)
         return KnownState(pos, vel, position_sigma_m, velocity_sigma_m_s)
 
     return at
@@ -243,12 +245,12 @@ def single_frame_fixes(imu, stamps, observations, body_R_cam: np.ndarray) -> tup
     for t, o in zip(stamps, observations):
         if o is None:
             continue
-        half = int(0.5e9 * (o.exposure_s if np.isfinite(o.exposure_s) else 0.5))
+        half = int(0.5 * NS_PER_S * (o.exposure_s if np.isfinite(o.exposure_s) else 0.5))
         lo, hi = np.searchsorted(imu.t_ns, [int(t) - half, int(t) + half])
         if hi <= lo:
             continue
-        f = imu.accel_body_m_s2[lo:hi].mean(axis=0)
-        lat, lon = earth.latitude_longitude_of_direction(o.ecef_R_cam @ (body_R_cam.T @ f))
+        up, _ = accelerometer_vertical(imu.accel_body_m_s2[lo:hi].mean(axis=0))
+        lat, lon = earth.latitude_longitude_of_direction(o.ecef_R_cam @ (body_R_cam.T @ up))
         out_t.append(int(t))
         out_p.append(earth.ecef_from_geodetic(lat, lon, 0.0))
     return np.asarray(out_t, dtype=np.int64), np.asarray(out_p).reshape(-1, 3)

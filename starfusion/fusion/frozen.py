@@ -110,9 +110,19 @@ class FrozenFactors:
         return entry
 
     def _relinearised(self, theta: gtsam.Values, marked) -> list[int]:
-        """The frozen factors on a marked key that are no longer at iSAM2's linearisation point."""
+        """The frozen factors on a marked key that are no longer at iSAM2's linearisation point.
+
+        A factor with a key gone from theta was marginalised by a fixed-lag smoother (which
+        keeps its information in a prior of its own): it is forgotten here.
+        """
         candidates = set()
         for key in marked:
             candidates |= self._by_key.get(key, set())
-        return sorted(i for i in candidates
-                      if not self._entries[i][1].equals(local_values(self._entries[i][1].keys(), theta), 0.0))
+        stale = []
+        for i in sorted(candidates):
+            keys = self._entries[i][1].keys()
+            if not all(theta.exists(key) for key in keys):
+                self._remove(i)
+            elif not self._entries[i][1].equals(local_values(keys, theta), 0.0):
+                stale.append(i)
+        return stale

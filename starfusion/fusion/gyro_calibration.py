@@ -29,12 +29,13 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from starfusion.timeutil import NS_PER_S
 from scipy.linalg import cho_factor, cho_solve, solve_triangular
 
 from starfusion import earth
 from starfusion.strapdown import _cumulative_product, so3_exp, so3_log
 
-NS = 1_000_000_000
 _PARAM_INDEX = ([0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2])  # (s_x, s_y, s_z, m_xy, m_xz, m_yz) in S
 MAX_KNOTS = 600
 MAX_INTERVAL_S = 300.0  # longer gaps: the bias is not linear over them and the ARW swamps the scale
@@ -93,7 +94,7 @@ def integrate_interval(t_ns: np.ndarray, gyro: np.ndarray, t0_ns: int, t1_ns: in
     edges = np.concatenate(([t0_ns], t_ns[lo:hi], [t1_ns])).astype(np.int64)
     edges = edges[np.r_[True, np.diff(edges) > 0]]
     mid = 0.5 * (edges[:-1] + edges[1:])
-    dt = np.diff(edges) / NS
+    dt = np.diff(edges) / NS_PER_S
     # only the samples around the interval: np.interp converts whole arrays, O(flight) per call
     near = slice(max(lo - 1, 0), min(hi + 1, len(t_ns)))
     w = np.stack([np.interp(mid, t_ns[near], gyro[near, i]) for i in range(3)], axis=1)
@@ -119,8 +120,8 @@ class GyroScaleCalibrator:
         # the normal matrix is dense (9 + 3 per knot): past MAX_KNOTS the knots spread out, so a
         # log of days does not take gigabytes and minutes per solve (10 h at 60 s: 1809 unknowns)
         span_ns = int(self.t[-1]) - self.t_start
-        self.knot_ns = max(int(knot_s * NS), -(-span_ns // MAX_KNOTS))
-        knot_s = self.knot_ns / NS
+        self.knot_ns = max(int(knot_s * NS_PER_S), -(-span_ns // MAX_KNOTS))
+        knot_s = self.knot_ns / NS_PER_S
         n_knots = int(span_ns // self.knot_ns) + 2
         self.n = 9 + 3 * n_knots
         self.N = np.zeros((self.n, self.n))
@@ -160,11 +161,11 @@ class GyroScaleCalibrator:
         turn-on bias (0.5 deg/s) alone turns a 150 s gap by 75 deg, far outside a linear model.
         """
         last, self.last = self.last, (int(t_ns), np.asarray(ecef_R_cam), np.asarray(cov_cam_rad2))
-        if last is None or not (0 < (t_ns - last[0]) / NS <= MAX_INTERVAL_S):
+        if last is None or not (0 < (t_ns - last[0]) / NS_PER_S <= MAX_INTERVAL_S):
             return 0.0
         t0, C0, cov0 = last
         t1, C1, cov1 = self.last
-        dt_s = (t1 - t0) / NS
+        dt_s = (t1 - t0) / NS_PER_S
         # the inertial rotation of the camera: ECEF attitudes with the Earth's turn between them put back
         dC = C0.T @ so3_exp(earth.EARTH_RATE_ECEF_RAD_S * dt_s) @ C1
         j, u = self._knot(0.5 * (t0 + t1))

@@ -12,8 +12,8 @@ from starfusion.fusion import batch
 from starfusion.fusion.config import FusionConfig
 from starfusion.fusion.online import OnlineEstimator
 from starfusion.fusion.preintegration import keyframe_times
-from starfusion.fusion.so3 import so3_log
 from starfusion.fusion.types import FrameObservation, FrameSource, FusionResult, KnownState, Trajectory
+from starfusion.strapdown import so3_log
 from starfusion.timeutil import format_utc_ns
 
 # on_state(t_ns, position_ecef_m, cov_position_ecef_m2): each online state as it is estimated

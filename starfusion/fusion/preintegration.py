@@ -15,8 +15,8 @@ import numpy as np
 from gtsam.symbol_shorthand import B, G, V, X
 
 from starfusion import earth
+from starfusion.timeutil import NS_PER_S
 
-NS = 1_000_000_000
 # The random-walk bias's widening for scale factor and axis misalignment, as a share of their
 # error at 1 g per sqrt(minute). 0.02 (until 2026-12) left the smoothed covariance
 # conservative; 0.01 on the tuning flights (tactical 101-104, consumer 8-11): smoothed NEES
@@ -69,12 +69,12 @@ class ImuNoise:
         # Gauss-Markov bias (sigma, tau) as a random walk of the same short-term growth: q = 2 sigma^2 / tau.
         # Scale factor and axis misalignment act as extra bias in manoeuvres: folded in at 1 g.
         mis = math.radians(g.axis_misalignment_deg)
-        sf_acc = 9.81 * (g.accel_scale_factor_ppm * 1e-6 + mis)
+        sf_acc = earth.STANDARD_GRAVITY_M_S2 * (g.accel_scale_factor_ppm * 1e-6 + mis)
         q_gm = 2.0 * g.accel_bias_instability_m_s2**2 / tau
         gm = bias_model == "gauss_markov"
         if gm:
             # only what tilts the vertical per axis: misalignment on x/y, scale factor on z (along gravity)
-            axis = SCALE_FACTOR_WALK_PER_SQRT_MIN * 9.81 * np.array([mis, mis, g.accel_scale_factor_ppm * 1e-6 + mis]) / math.sqrt(60.0)
+            axis = SCALE_FACTOR_WALK_PER_SQRT_MIN * earth.STANDARD_GRAVITY_M_S2 * np.array([mis, mis, g.accel_scale_factor_ppm * 1e-6 + mis]) / math.sqrt(60.0)
             q_iso = q_gm
         else:
             axis = np.zeros(3)
@@ -175,7 +175,7 @@ class ImuCursor:
 
     def __init__(self, t_ns: np.ndarray, accel: np.ndarray, gyro: np.ndarray, max_gap_s: float, warn: Callable[[str], None]):
         self.t, self.f, self.w = t_ns, accel, gyro
-        self.max_gap_ns = int(max_gap_s * NS)
+        self.max_gap_ns = int(max_gap_s * NS_PER_S)
         self.warn = warn
         # gyro scale factor / axis error estimated in flight (gyro_calibration): w_meas = (I + S) w + b
         self.gyro_S = np.zeros((3, 3))
@@ -193,15 +193,15 @@ class ImuCursor:
                 if i + 1 < n and t[i] <= cur and t[i + 1] > cur:
                     span = int(t[i + 1] - t[i])
                     if span > self.max_gap_ns:
-                        self.warn(f"IMU gap of {span / NS:.3f} s after t={int(t[i])} ns: coasting on the interpolated samples")
+                        self.warn(f"IMU gap of {span / NS_PER_S:.3f} s after t={int(t[i])} ns: coasting on the interpolated samples")
                     w = ((cur + end) / 2 - t[i]) / span
                     f = self.f[i] * (1 - w) + self.f[i + 1] * w
                     g = self.w[i] * (1 - w) + self.w[i + 1] * w
                 else:
                     if end - cur > self.max_gap_ns:
-                        self.warn(f"no IMU samples for {(end - cur) / NS:.3f} s after t={cur} ns: coasting on the last sample")
+                        self.warn(f"no IMU samples for {(end - cur) / NS_PER_S:.3f} s after t={cur} ns: coasting on the last sample")
                     f, g = self.f[min(i, n - 1)], self.w[min(i, n - 1)]
-                pim.integrateMeasurement(f, g - self.gyro_S @ g, (end - cur) / NS)
+                pim.integrateMeasurement(f, g - self.gyro_S @ g, (end - cur) / NS_PER_S)
             cur = end
             if i + 1 < n and end >= t[i + 1]:
                 i += 1
@@ -219,7 +219,7 @@ class ImuCursor:
             return None
         f = np.linalg.norm(self.f[win], axis=1)
         w = np.linalg.norm(self.w[win], axis=1)
-        return float(np.max(np.abs(f - 9.81))), float(np.max(w))
+        return float(np.max(np.abs(f - earth.STANDARD_GRAVITY_M_S2))), float(np.max(w))
 
     def mean(self, t_lo_ns: int, t_hi_ns: int) -> tuple[np.ndarray, np.ndarray] | None:
         win = self._window(t_lo_ns, t_hi_ns)
@@ -258,7 +258,7 @@ def predict_state(pim, pose_i: gtsam.Pose3, v_i: np.ndarray, bias, g_i: np.ndarr
 
 def keyframe_times(frame_t_ns: Sequence[int], t_start_ns: int, t_end_ns: int, interval_s: float) -> np.ndarray:
     """Frame times inside [start, end], plus fill-in times so no interval exceeds 1.5 x ``interval_s``."""
-    step = int(interval_s * NS)
+    step = int(interval_s * NS_PER_S)
     ft = np.asarray([t for t in frame_t_ns if t_start_ns <= t <= t_end_ns], dtype=np.int64)
     out: list[int] = []
     last = int(ft[0]) if len(ft) else t_start_ns

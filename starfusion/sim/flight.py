@@ -28,7 +28,7 @@ course. The ship keeps its heading and sways about it; its accelerometers see
 the side forces that implies.
 
 Time: ``t_s`` counts seconds since the flight start; ``t0_utc_ns`` (integer ns
-of POSIX UTC) is the start, so ``t_utc_ns = t0_utc_ns + round(t_s * 1e9)``.
+of POSIX UTC) is the start, so ``t_utc_ns = t0_utc_ns + round(t_s * NS_PER_S)``.
 """
 
 from __future__ import annotations
@@ -42,6 +42,7 @@ from scipy.interpolate import BSpline, make_interp_spline
 from starfusion import earth
 from starfusion.errors import InputError, TimeInputError
 from starfusion.strapdown import NavState
+from starfusion.timeutil import NS_PER_S
 
 PROFILES = ("small_drone", "fixed_wing", "ship")
 MAX_DURATION_S = 24.0 * 3600.0
@@ -426,7 +427,7 @@ class Trajectory:
         sr, cr, sp, cp = np.sin(roll), np.cos(roll), np.sin(pitch), np.cos(pitch)
         omega_nb_body = np.stack((rd - yd * sp, pd * cr + yd * sr * cp, -pd * sr + yd * cr * cp), axis=-1)
         omega_ib_body = np.einsum("kji,kj->ki", c_nb, omega_in_ned) + omega_nb_body
-        t_ns = np.int64(self.t0_utc_ns) + np.round(t * 1e9).astype(np.int64)
+        t_ns = np.int64(self.t0_utc_ns) + np.round(t * NS_PER_S).astype(np.int64)
         return TruthSamples(
             t_s=t,
             t_utc_ns=t_ns,

@@ -49,7 +49,10 @@ _CULL_MARGIN_RAD = math.radians(1.0)
 
 
 def _rotvec_matrix(rotvec: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a rotation vector (axis * angle, rad), Rodrigues' formula."""
+    """Rotation matrix of a rotation vector (axis * angle, rad), Rodrigues' formula.
+
+    Written here again on purpose (not ``strapdown.so3_exp``): the renderer shares no code with
+    the fix path it checks (module notes)."""
     theta = float(np.linalg.norm(rotvec))
     if theta < 1e-15:
         return np.eye(3)

@@ -31,6 +31,7 @@ import numpy as np
 from starfusion.camera import CameraModel
 from starfusion.errors import InputError, StarfusionError
 from starfusion.stars import StarList
+from starfusion.strapdown import so3_exp
 
 RAD_TO_ARCSEC = 180.0 * 3600.0 / np.pi
 
@@ -143,14 +144,6 @@ def kabsch_rotation(dirs_cam: np.ndarray, dirs_ref: np.ndarray, weights: np.ndar
     return U @ np.diag([1.0, 1.0, d]) @ Vt
 
 
-def _so3_exp(w: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(w))
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if th < 1e-12:
-        return np.eye(3) + K
-    return np.eye(3) + np.sin(th) / th * K + (1.0 - np.cos(th)) / (th * th) * (K @ K)
-
-
 def _distort(xn: np.ndarray, yn: np.ndarray, dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     k1, k2, p1, p2, k3 = dist
     r2 = xn * xn + yn * yn
@@ -240,11 +233,11 @@ class _Model:
 
     def unpack(self, p: np.ndarray) -> tuple[np.ndarray, CameraModel]:
         fx, fy, cx, cy, dist = self._intrinsics(p)
-        return self.R0 @ _so3_exp(p[:3]), _camera_like(self.camera0, fx, fy, cx, cy, tuple(dist))
+        return self.R0 @ so3_exp(p[:3]), _camera_like(self.camera0, fx, fy, cx, cy, tuple(dist))
 
     def project(self, p: np.ndarray, v_cam0: np.ndarray) -> np.ndarray:
         # v_cam = Exp(dtheta)^T R0^T v_ref, with v_cam0 = R0^T v_ref precomputed (rows).
-        v = v_cam0 @ _so3_exp(p[:3])
+        v = v_cam0 @ so3_exp(p[:3])
         fx, fy, cx, cy, dist = self._intrinsics(p)
         xd, yd = _distort(v[:, 0] / v[:, 2], v[:, 1] / v[:, 2], dist)
         return np.column_stack((fx * xd + cx, fy * yd + cy))

@@ -9,6 +9,7 @@ import numpy as np
 from gtsam.symbol_shorthand import M, X
 
 from starfusion.fusion.factors import robust
+from starfusion.strapdown import skew
 
 
 def camera_attitude(pose_key: int, mount_key: int, ecef_R_cam_measured: np.ndarray, body_R_cam_nominal: np.ndarray,
@@ -35,7 +36,7 @@ def camera_attitude(pose_key: int, mount_key: int, ecef_R_cam_measured: np.ndarr
 
 def so3_right_jacobian_inverse(r: np.ndarray) -> np.ndarray:
     theta = float(np.linalg.norm(r))
-    W = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
+    W = skew(r)
     if theta < 1e-8:
         return np.eye(3) + 0.5 * W
     return np.eye(3) + 0.5 * W + (1.0 / theta**2 - (1.0 + math.cos(theta)) / (2.0 * theta * math.sin(theta))) * (W @ W)

@@ -16,8 +16,8 @@ import numpy as np
 
 from starfusion.fusion.config import PLATE_RATE_MAX_SPAN_S
 from starfusion.fusion.measurements.zenith_fix import gyro_rate_sigma
-from starfusion.fusion.so3 import so3_log
 from starfusion.fusion.types import FrameObservation
+from starfusion.strapdown import so3_log
 from starfusion.timeutil import NS_PER_S
 
 

@@ -28,8 +28,7 @@ import numpy as np
 
 from starfusion import earth
 from starfusion.fusion.config import EARTH_RADIUS_M, MIN_EXPOSURE_S, TURN_MODEL_FRACTION
-from starfusion.fusion.so3 import so3_exp, so3_log
-from starfusion.strapdown import accelerometer_vertical
+from starfusion.strapdown import accelerometer_vertical, so3_exp, so3_log
 
 # finite-difference steps of the fix's Jacobian: velocity (m/s), bias (m/s^2, rad/s), mount (rad)
 _STEP_VELOCITY = 0.1
