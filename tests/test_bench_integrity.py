@@ -5,6 +5,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import pytest
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 
 from bench_integrity import KINDS, make_cases, run_case  # noqa: E402
@@ -16,6 +18,7 @@ def test_cases_are_seeded_and_a_shorter_run_is_a_prefix():
     assert [c for c in two if c.index == 0] == one
 
 
+@pytest.mark.slow
 def test_each_class_is_classified_against_the_truth():
     cases = {c.kind: c for c in make_cases(27, 1)}
     outcomes = {kind: run_case(cases[kind])["outcome"] for kind in ("streaks", "mirrored", "wrong_time")}

@@ -58,6 +58,7 @@ def test_zenith_outside_iers_table_warns(capsys):
     assert json.loads(captured.out)["eop_source"] == "unknown"
 
 
+@pytest.mark.slow
 def test_demo(capsys):
     assert main(["demo"]) == 0
     out = capsys.readouterr().out

@@ -176,8 +176,7 @@ def stars(frame):
 
 def test_centroid_rms_by_snr(frame, stars):
     table = centroid_errors_by_snr(frame, stars)
-    report = ", ".join(f"SNR {lo:g}-{hi:g}: n={n} rms={rms:.3f}px" for lo, hi, n, rms in table)
-    print(report)
+    report = ", ".join(f"SNR {lo:g}-{hi:g}: n={n} rms={rms:.3f}px" for lo, hi, n, rms in table)  # the failure message
     by_lo = {lo: (n, rms) for lo, hi, n, rms in table}
     n50, rms50 = by_lo[50]
     n100, rms100 = by_lo[100]

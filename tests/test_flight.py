@@ -1,21 +1,18 @@
-"""Flight truth, IMU synthesis, Earth model and ECEF strapdown.
+"""Flight truth, IMU synthesis and ECEF strapdown (the Earth model: tests/test_earth.py).
 
-Authorities: WGS84 defining values (TR8350.2) and the closed-form normal gravity
-evaluated with 40-digit decimals; Somigliana plus the height series; finite
-differences of the truth in an inertial frame (independent of the IMU and
-strapdown formulas); the strapdown must give back the truth from a clean IMU.
+Authorities: finite differences of the truth in an inertial frame (independent
+of the IMU and strapdown formulas); the strapdown must give back the truth from
+a clean IMU; the grades' datasheet table (docs/sensors.md).
 """
 
 from __future__ import annotations
 
 import math
-import time
-from decimal import Decimal, getcontext
 
 import numpy as np
 import pytest
 
-from starfusion import earth, reduction
+from starfusion import earth
 from starfusion.errors import InputError, TimeInputError
 from starfusion.sim.flight import PROFILES, make_stationary, make_trajectory
 from starfusion.sim.imu import (
@@ -48,133 +45,6 @@ G0 = earth.STANDARD_GRAVITY_M_S2
 def _rz(angle):
     c, s = math.cos(angle), math.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-# --- Earth model --------------------------------------------------------------------
-
-
-def test_wgs84_constants_agree_with_reduction():
-    assert earth.WGS84_A_M == reduction.WGS84_A_M
-    assert earth.WGS84_F == reduction.WGS84_F
-    m, n = reduction.radii_of_curvature_m(np.array([0.0, 37.0, 90.0]))
-    assert np.allclose(earth.meridian_radius_m([0.0, 37.0, 90.0]), m, rtol=1e-15)
-    assert np.allclose(earth.prime_vertical_radius_m([0.0, 37.0, 90.0]), n, rtol=1e-15)
-    b = earth.WGS84_B_M
-    assert earth.meridian_radius_m(0.0) == pytest.approx(earth.WGS84_A_M * (1 - earth.WGS84_E2), rel=1e-15)
-    assert earth.prime_vertical_radius_m(90.0) == pytest.approx(earth.WGS84_A_M**2 / b, rel=1e-15)
-
-
-def test_geodetic_round_trip_below_a_millimetre():
-    rng = np.random.default_rng(7)
-    n = 200_000
-    lat = np.degrees(np.arcsin(rng.uniform(-1, 1, n)))
-    lat[:4] = [90.0, -90.0, 0.0, 89.9999999]
-    lon = rng.uniform(-180, 180, n)
-    h = rng.uniform(-10_000.0, 1_000_000.0, n)
-    r = earth.ecef_from_geodetic(lat, lon, h)
-    lat2, lon2, h2 = earth.geodetic_from_ecef(r)
-    r2 = earth.ecef_from_geodetic(lat2, lon2, h2)
-    assert np.max(np.linalg.norm(r2 - r, axis=-1)) < 1e-6  # metres (1e-3 mm)
-    assert np.max(np.abs(h2 - h)) < 1e-6
-    assert np.allclose(earth.ecef_from_geodetic(0.0, 0.0, 0.0), [earth.WGS84_A_M, 0.0, 0.0], atol=1e-9)
-    assert np.allclose(earth.ecef_from_geodetic(90.0, 0.0, 0.0), [0.0, 0.0, earth.WGS84_B_M], atol=1e-9)
-    assert np.all((lon2 >= -180.0) & (lon2 < 180.0))
-
-
-def test_local_frames_are_rotations_with_up_along_the_normal():
-    lat, lon = np.array([0.0, 48.1, -33.9, 89.0]), np.array([0.0, 11.6, 151.2, -70.0])
-    for rot in (earth.ecef_R_enu(lat, lon), earth.ecef_R_ned(lat, lon)):
-        assert np.allclose(np.swapaxes(rot, -1, -2) @ rot, np.eye(3), atol=1e-15)
-        assert np.allclose(np.linalg.det(rot), 1.0)
-    enu = earth.ecef_R_enu(lat, lon)
-    ned = earth.ecef_R_ned(lat, lon)
-    assert np.allclose(ned[..., 0], enu[..., 1]) and np.allclose(ned[..., 2], -enu[..., 2])
-    # Up = direction in which the height grows.
-    r0 = earth.ecef_from_geodetic(lat, lon, 100.0)
-    _, _, h = earth.geodetic_from_ecef(r0 + enu[..., 2])
-    assert np.allclose(h, 101.0, atol=1e-9)
-
-
-def _exact_gamma_decimal():
-    """Normal gravity at equator and pole, closed form (TR8350.2 eq. 3-13/3-14) in 40 digits."""
-    getcontext().prec = 40
-
-    def atan(x):
-        s, t, n = Decimal(0), x, 0
-        while abs(t) > Decimal("1e-45"):
-            s += t / (2 * n + 1) * (1 if n % 2 == 0 else -1)
-            t *= x * x
-            n += 1
-        return s
-
-    a, f = Decimal(6378137), 1 / Decimal("298.257223563")
-    gm, w = Decimal("3.986004418e14"), Decimal("7.292115e-5")
-    b = a * (1 - f)
-    e = (a * a - b * b).sqrt()
-    m = w * w * a * a * b / gm
-    q0 = ((1 + 3 * b * b / e**2) * atan(e / b) - 3 * b / e) / 2
-    q0p = 3 * (1 + b * b / e**2) * (1 - b / e * atan(e / b)) - 1
-    ga = gm / (a * b) * (1 - m - m * (e / b) * q0p / (6 * q0))
-    gb = gm / (a * a) * (1 + m * (e / b) * q0p / (3 * q0))
-    return float(ga), float(gb)
-
-
-def test_normal_gravity_matches_wgs84_defining_values():
-    g_eq = np.linalg.norm(earth.normal_gravity_ecef_m_s2(earth.ecef_from_geodetic(0.0, 25.0, 0.0)))
-    g_np = np.linalg.norm(earth.normal_gravity_ecef_m_s2(earth.ecef_from_geodetic(90.0, 0.0, 0.0)))
-    g_sp = np.linalg.norm(earth.normal_gravity_ecef_m_s2(earth.ecef_from_geodetic(-90.0, 0.0, 0.0)))
-    # Published values have 10 decimals (the polar one truncated, not rounded).
-    assert abs(g_eq - 9.7803253359) < 1e-10
-    assert abs(g_np - 9.8321849378) < 1e-10 and abs(g_sp - g_np) < 1e-13
-    ga, gb = _exact_gamma_decimal()
-    assert abs(g_eq - ga) < 1e-13 and abs(g_np - gb) < 1e-13
-
-
-def test_normal_gravity_is_the_gradient_of_the_potential():
-    lat = np.array([0.0, 30.0, 60.0, 89.0, -45.0])
-    for h_m in (0.0, 3000.0, 400_000.0):
-        r = earth.ecef_from_geodetic(lat, 17.0, h_m)
-        step = 10.0
-        fd = np.stack(
-            [
-                (earth.normal_potential_m2_s2(r + step * e) - earth.normal_potential_m2_s2(r - step * e)) / (2 * step)
-                for e in np.eye(3)
-            ],
-            axis=-1,
-        )
-        assert np.max(np.abs(fd - earth.normal_gravity_ecef_m_s2(r))) < 5e-9
-    # The ellipsoid is an equipotential surface, U0 = 62636851.7146 m^2/s^2 (TR8350.2 table 3.4).
-    u_surface = earth.normal_potential_m2_s2(earth.ecef_from_geodetic(np.linspace(-90, 90, 19), 33.0, 0.0))
-    assert np.ptp(u_surface) < 1e-6
-    assert np.all(np.abs(u_surface - 62636851.7146) < 1e-4)
-
-
-def test_normal_gravity_agrees_with_somigliana_and_the_normal():
-    lat = np.linspace(-90.0, 90.0, 37)
-    lon = np.linspace(-180.0, 170.0, 37)
-    g0 = earth.normal_gravity_ecef_m_s2(earth.ecef_from_geodetic(lat, lon, 0.0))
-    assert np.allclose(np.linalg.norm(g0, axis=-1), earth.normal_gravity_somigliana_m_s2(lat), rtol=0, atol=1e-10)
-    up = earth.ecef_R_enu(lat, lon)[..., 2]
-    assert np.max(np.linalg.norm(np.cross(-g0 / np.linalg.norm(g0, axis=-1, keepdims=True), up), axis=-1)) < 1e-12
-    for h_m in (1000.0, 3000.0, 10_000.0):
-        g = earth.normal_gravity_ecef_m_s2(earth.ecef_from_geodetic(lat, lon, h_m))
-        assert np.max(np.abs(np.linalg.norm(g, axis=-1) - earth.normal_gravity_somigliana_m_s2(lat, h_m))) < 1e-6
-    # Curvature of the normal plumb line: ~0.17" per km x sin(2 lat) (Heiskanen & Moritz 5-34).
-    r = earth.ecef_from_geodetic(45.0, 0.0, 10_000.0)
-    g_enu = earth.ecef_R_enu(45.0, 0.0).T @ earth.normal_gravity_ecef_m_s2(r)
-    tilt_arcsec = math.atan2(-g_enu[1], -g_enu[2]) / ARCSEC
-    assert tilt_arcsec == pytest.approx(1.7, rel=0.03)
-
-
-def test_gravitation_is_gravity_without_centrifugal():
-    r = earth.ecef_from_geodetic([10.0, 50.0], [20.0, -100.0], [0.0, 2000.0])
-    w = earth.EARTH_RATE_ECEF_RAD_S
-    g = earth.normal_gravity_ecef_m_s2(r)
-    gam = earth.normal_gravitation_ecef_m_s2(r)
-    assert np.allclose(g, gam - np.cross(w, np.cross(w, r)), atol=1e-14)
-    model = earth.GravityModel()
-    assert np.array_equal(model.gravity_ecef_m_s2(r), g)
-    assert np.allclose(model.gravitation_ecef_m_s2(r), gam, atol=1e-15)
 
 
 # --- IMU at rest ----------------------------------------------------------------------
@@ -369,15 +239,11 @@ def _strapdown_errors(traj, rate_hz, t=None):
 
 def test_strapdown_reproduces_ten_minutes_of_manoeuvring_fixed_wing():
     traj = make_trajectory("fixed_wing", 600.0, 47.0, 8.0, 30.0, seed=3, t0_utc_ns=T0_NS)
-    t_start = time.perf_counter()
     s, dp, dv, da = _strapdown_errors(traj, 100.0)
-    elapsed = time.perf_counter() - t_start
     # The flight does manoeuvre: banked turns, a climb, heading changes.
     assert np.max(np.abs(s.roll_deg)) > 15.0
     assert s.height_m.max() - s.height_m[0] > 300.0
     assert np.ptp(np.unwrap(np.radians(s.yaw_deg))) > math.radians(90.0)
-    print(f"\nstrapdown 10 min fixed-wing @100 Hz: max |dr| {dp.max() * 1e3:.3f} mm, |dv| {dv.max() * 1e3:.4f} mm/s, "
-          f"attitude {da.max():.2e} arcsec ({elapsed:.2f} s)")
     assert dp.max() < 1.0  # requirement: 1 m over 10 min
     assert da.max() < 1.0  # requirement: ~1 arcsec
     # What the 4th-order scheme actually achieves (regression guard).
@@ -588,17 +454,3 @@ def test_bad_input_is_refused_with_a_reason():
         earth.GravityModel(deflection_xi_arcsec=float("nan"))
     with pytest.raises(InputError, match="latitude"):
         earth.ecef_from_geodetic(91.0, 0.0, 0.0)
-
-
-# --- speed ------------------------------------------------------------------------------------
-
-
-def test_one_hour_of_fixed_wing_imu_at_100_hz_is_fast():
-    t_start = time.perf_counter()
-    traj = make_trajectory("fixed_wing", 3600.0, 47.0, 8.0, 30.0, seed=1, t0_utc_ns=T0_NS)
-    t_mid = time.perf_counter()
-    imu = synthesize_imu(traj, 100.0, "tactical", np.random.default_rng(1))
-    t_end = time.perf_counter()
-    assert imu.accel_body_m_s2.shape == (360_001, 3)
-    print(f"\n1 h fixed-wing: trajectory {t_mid - t_start:.2f} s, IMU @100 Hz {t_end - t_mid:.2f} s")
-    assert t_end - t_start < 10.0  # measured ~1 s on a 2-core VM

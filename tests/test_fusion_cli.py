@@ -11,6 +11,8 @@ from starfusion.cli import main
 from starfusion.flightlog import read_flight_log
 from starfusion.outputs import partial_path
 
+pytestmark = pytest.mark.slow  # renders and fuses flights through the CLI
+
 
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory):

@@ -168,6 +168,7 @@ def _coast(truth, imu, n_s: int, position_dependent: bool) -> float:
     return float(np.hypot(n, e))
 
 
+@pytest.mark.slow
 def test_earth_fixed_imu_factor_physics(tmp_path):
     """Noise-free IMU through the graph's IMU factors in ECEF: metres over 5 minutes with position-dependent
     gravity (and the factor's Coriolis/centrifugal terms); a constant-gravity frame drifts kilometres."""

@@ -306,6 +306,7 @@ def _command(name: str, log, out, fixes) -> list[str]:
     return [name, str(log), "-o", str(out)]
 
 
+@pytest.mark.slow
 def test_fuzzed_logs_never_crash_never_hide_a_loss_and_outputs_read_back(small_log, tmp_path, capsys):
     _, path, fixes = small_log
     outcomes: dict[str, int] = {}
@@ -338,6 +339,4 @@ def test_fuzzed_logs_never_crash_never_hide_a_loss_and_outputs_read_back(small_l
             assert not partial_path(out).exists(), (name, command)
             key = f"{command}: exit {status}"
             outcomes[key] = outcomes.get(key, 0) + 1
-    print(f"fuzzed {len(cases)} logs x {len(READING_COMMANDS)} commands: " + ", ".join(
-        f"{k} x{v}" for k, v in sorted(outcomes.items())))
-    assert sum(outcomes.values()) == len(cases) * len(READING_COMMANDS)
+    assert sum(outcomes.values()) == len(cases) * len(READING_COMMANDS), outcomes

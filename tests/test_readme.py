@@ -4,6 +4,8 @@ import re
 import shlex
 from pathlib import Path
 
+import pytest
+
 from starfusion.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -16,6 +18,7 @@ def test_readme_has_examples():
     assert len(CLI_LINES) >= 5 and PY_BLOCKS
 
 
+@pytest.mark.slow
 def test_readme_cli_lines_in_order(tmp_path, monkeypatch, capsys):
     # later lines use what earlier ones wrote (the demo's frames), as a reader would
     monkeypatch.chdir(tmp_path)
@@ -24,6 +27,7 @@ def test_readme_cli_lines_in_order(tmp_path, monkeypatch, capsys):
         assert capsys.readouterr().out.strip(), line
 
 
+@pytest.mark.slow
 def test_readme_python_blocks(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     for block in PY_BLOCKS:

@@ -46,6 +46,7 @@ def test_fit_refuses_short_trails_and_an_uncertain_sign():
     assert fit_trail_rate(_synthetic(camera, w, rng, n=5), camera, 0.5, w, 20 * DEG_H) is None
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rate_deg_s", [0.2, 1.0])
 def test_rate_from_a_rendered_frame_agrees_with_the_truth_within_its_sigma(rate_deg_s):
     """Rendered full-resolution frames turning about random axes: the fitted rate's error against

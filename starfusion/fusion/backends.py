@@ -32,19 +32,50 @@ def isam2_params() -> gtsam.ISAM2Params:
     return params
 
 
-class Isam2Backend:
-    """Full iSAM2 over every keyframe so far."""
+class _Backend:
+    """What both solvers answer alike: the estimate and marginals of keyframe states (``_solver``: GTSAM's)."""
 
-    restartable = True  # the online re-solve can start a new one from a batch estimate
+    restartable = False  # whether the online re-solve can start a new one from a batch estimate
 
-    def __init__(self) -> None:
-        self._isam = gtsam.ISAM2(isam2_params())
+    def __init__(self, solver) -> None:
+        self._solver = solver
         self._frozen = FrozenFactors()
 
     def add(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamps: dict[int, int],
             last: list[int] | None = None) -> None:
         """New factors and states (stamps: key -> ns; last: keys to eliminate last instead of iSAM2's default)."""
-        self._frozen.update(self._update, self._isam.getLinearizationPoint, graph, values, stamps, last)
+        self._frozen.update(self._update, self._solver.getLinearizationPoint, graph, values, stamps, last)
+
+    def estimate(self, k: int):
+        """Pose, velocity, bias, mount (matrix) and the pose's marginal (6x6, body tangent) of keyframe k."""
+        s = self._solver
+        return (s.calculateEstimatePose3(X(k)), np.asarray(s.calculateEstimateVector(V(k))),
+                s.calculateEstimateConstantBias(B(k)), s.calculateEstimateRot3(M(k)).matrix(), s.marginalCovariance(X(k)))
+
+    def marginal(self, key: int) -> np.ndarray:
+        return np.asarray(self._solver.marginalCovariance(key))
+
+    def vector(self, key: int) -> np.ndarray:
+        return self._solver.calculateEstimateVector(key)
+
+    def bias(self, key: int):
+        return self._solver.calculateEstimateConstantBias(key)
+
+    def joint_marginal(self, keys: list[int]) -> np.ndarray:
+        jm = self._isam2().jointMarginalCovariance(keys)
+        return np.block([[np.asarray(jm.at(a, b)) for b in keys] for a in keys])
+
+
+class Isam2Backend(_Backend):
+    """Full iSAM2 over every keyframe so far."""
+
+    restartable = True
+
+    def __init__(self) -> None:
+        super().__init__(gtsam.ISAM2(isam2_params()))
+
+    def _isam2(self) -> gtsam.ISAM2:
+        return self._solver
 
     def _update(self, graph, values, stamps, remove, last=None) -> tuple[list[int], list[int]]:
         # last: refrozen factors are on old states, which would otherwise go to the top of the
@@ -54,74 +85,32 @@ class Isam2Backend:
             groups = gtsam.KeyGroupMap()
             for key in last:
                 groups.insert2(key, 1)
-            result = self._isam.update(graph, values, remove, groups)
+            result = self._solver.update(graph, values, remove, groups)
         else:
-            result = self._isam.update(graph, values, remove)
+            result = self._solver.update(graph, values, remove)
         return list(result.getNewFactorsIndices()), list(result.getMarkedKeys())
-
-    def estimate(self, k: int):
-        """Pose, velocity, bias, mount (matrix) and the pose's marginal (6x6, body tangent) of keyframe k."""
-        isam = self._isam
-        return (isam.calculateEstimatePose3(X(k)), np.asarray(isam.calculateEstimateVector(V(k))),
-                isam.calculateEstimateConstantBias(B(k)), isam.calculateEstimateRot3(M(k)).matrix(),
-                isam.marginalCovariance(X(k)))
-
-    def joint_marginal(self, keys: list[int]) -> np.ndarray:
-        jm = self._isam.jointMarginalCovariance(keys)
-        return np.block([[np.asarray(jm.at(a, b)) for b in keys] for a in keys])
-
-    def marginal(self, key: int) -> np.ndarray:
-        return np.asarray(self._isam.marginalCovariance(key))
-
-    def vector(self, key: int) -> np.ndarray:
-        return self._isam.calculateEstimateVector(key)
-
-    def bias(self, key: int):
-        return self._isam.calculateEstimateConstantBias(key)
 
     def all_values(self) -> gtsam.Values:
         """Each state as last solved (older states keep the value they had when newest)."""
-        return self._isam.calculateEstimate()
+        return self._solver.calculateEstimate()
 
 
-class FixedLagBackend:
+class FixedLagBackend(_Backend):
     """gtsam's IncrementalFixedLagSmoother over ``lag_s`` seconds (it orders by time itself)."""
 
-    restartable = False
-
     def __init__(self, lag_s: float) -> None:
-        self._smoother = gtsam.IncrementalFixedLagSmoother(lag_s, isam2_params())
-        self._frozen = FrozenFactors()
+        super().__init__(gtsam.IncrementalFixedLagSmoother(lag_s, isam2_params()))
 
-    def add(self, graph, values, stamps, last=None) -> None:
-        self._frozen.update(self._update, self._smoother.getLinearizationPoint, graph, values, stamps, last)
+    def _isam2(self) -> gtsam.ISAM2:
+        return self._solver.getISAM2()
 
     def _update(self, graph, values, stamps, remove, last=None) -> tuple[list[int], list[int]]:
         ts = gtsam.FixedLagSmootherKeyTimestampMap()
         for key, t in stamps.items():
             ts.insert((key, t / NS_PER_S))
-        self._smoother.update(graph, values, ts, remove)
-        result = self._smoother.getISAM2Result()
+        self._solver.update(graph, values, ts, remove)
+        result = self._solver.getISAM2Result()
         return list(result.getNewFactorsIndices()), list(result.getMarkedKeys())
-
-    def estimate(self, k: int):
-        sm = self._smoother
-        return (sm.calculateEstimatePose3(X(k)), np.asarray(sm.calculateEstimateVector(V(k))),
-                sm.calculateEstimateConstantBias(B(k)), sm.calculateEstimateRot3(M(k)).matrix(),
-                sm.marginalCovariance(X(k)))
-
-    def joint_marginal(self, keys: list[int]) -> np.ndarray:
-        jm = self._smoother.getISAM2().jointMarginalCovariance(keys)
-        return np.block([[np.asarray(jm.at(a, b)) for b in keys] for a in keys])
-
-    def marginal(self, key: int) -> np.ndarray:
-        return np.asarray(self._smoother.marginalCovariance(key))
-
-    def vector(self, key: int) -> np.ndarray:
-        return self._smoother.calculateEstimateVector(key)
-
-    def bias(self, key: int):
-        return self._smoother.calculateEstimateConstantBias(key)
 
     def all_values(self) -> None:
         return None  # old states are marginalised out: start from the online states instead
