@@ -22,12 +22,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from starfusion.earth import STANDARD_GRAVITY_M_S2
 from starfusion.errors import InputError
 
 P0_PA = 101325.0  # sea-level standard pressure
 T0_K = 288.15  # sea-level standard temperature
 LAPSE_K_M = 0.0065  # tropospheric temperature lapse rate
-G0_M_S2 = 9.80665  # standard gravity
+G0_M_S2 = STANDARD_GRAVITY_M_S2  # the ICAO atmosphere is defined with standard gravity
 R_AIR_J_KG_K = 287.05287  # specific gas constant of dry air (ICAO)
 EXPONENT = G0_M_S2 / (R_AIR_J_KG_K * LAPSE_K_M)  # 5.25588
 TROPOPAUSE_M = 11000.0  # upper limit of the model's validity

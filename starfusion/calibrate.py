@@ -18,12 +18,12 @@ from scipy.sparse import lil_matrix
 from scipy.spatial.transform import Rotation
 
 from starfusion.camera import CameraModel
+from starfusion.earth import RAD_TO_ARCSEC
 from starfusion.errors import InputError
 from starfusion.fix import Atmosphere, observed_directions, validate_up_cam
 from starfusion.solvers.base import PlateSolver
 from starfusion.solvers.refit import project_to_pixels
 
-RAD_TO_ARCSEC = 180.0 * 3600.0 / np.pi
 _GLOBALS = ("focal_scale", "k1", "k2", "cx_px", "cy_px")
 
 

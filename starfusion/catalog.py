@@ -73,6 +73,7 @@ from pathlib import Path
 
 import numpy as np
 
+from starfusion.earth import MAS_TO_RAD
 from starfusion.errors import DependencyMissingError, InputError
 
 # Gaia DR3 reference epoch (TCB Julian year); the merged catalogue is at that epoch.
@@ -87,7 +88,6 @@ MAX_MAG_DIFFERENCE = 1.0
 PRECISE_EPOCHS_JYEAR = (2000.0, 2035.0)
 PRECISE_MAX_ERROR_MAS = 100.0
 
-_MAS_TO_RAD = np.pi / (180.0 * 3600.0 * 1000.0)
 
 _RECORD = np.dtype(
     [("source_id", "<i8"), ("ra", "<f8"), ("dec", "<f8"), ("mag", "<f4"), ("pmra", "<f4"), ("pmdec", "<f4")]
@@ -340,7 +340,7 @@ def _propagated_unit(hip: Hipparcos2Catalog, epoch_jyear: float) -> np.ndarray:
     """Linear space motion, zero radial velocity (as starfusion.solvers.epoch, which imports this module)."""
     ra, dec = np.radians(hip.ra_deg), np.radians(hip.dec_deg)
     sa, ca, sd, cd = np.sin(ra), np.cos(ra), np.sin(dec), np.cos(dec)
-    dt_rad = (epoch_jyear - hip.epoch_jyear) * _MAS_TO_RAD
+    dt_rad = (epoch_jyear - hip.epoch_jyear) * MAS_TO_RAD
     mu_a, mu_d = hip.pmra_mas_yr * dt_rad, hip.pmdec_mas_yr * dt_rad
     u = np.column_stack((cd * ca - mu_a * sa - mu_d * sd * ca, cd * sa + mu_a * ca - mu_d * sd * sa, sd + mu_d * cd))
     return u / np.linalg.norm(u, axis=1, keepdims=True)
@@ -350,7 +350,7 @@ def _separation_mas(ra1_deg, dec1_deg, ra2_deg, dec2_deg) -> np.ndarray:
     """Haversine separation, accurate at mas scales."""
     ra1, dec1, ra2, dec2 = (np.radians(x) for x in (ra1_deg, dec1_deg, ra2_deg, dec2_deg))
     h = np.sin(0.5 * (dec2 - dec1)) ** 2 + np.cos(dec1) * np.cos(dec2) * np.sin(0.5 * (ra2 - ra1)) ** 2
-    return 2.0 * np.arcsin(np.sqrt(np.clip(h, 0.0, 1.0))) / _MAS_TO_RAD
+    return 2.0 * np.arcsin(np.sqrt(np.clip(h, 0.0, 1.0))) / MAS_TO_RAD
 
 
 def _pairs_within(ra_deg, dec_deg, ref_ra_deg, ref_dec_deg, radius_mas: float):

@@ -42,6 +42,8 @@ WGS84_GAMMA_POLE_M_S2 = 9.8321849378
 # Conventional "g" for expressing accelerations in g / ug / mg.
 STANDARD_GRAVITY_M_S2 = 9.80665
 ARCSEC_TO_RAD = math.pi / (180.0 * 3600.0)
+RAD_TO_ARCSEC = 180.0 * 3600.0 / math.pi
+MAS_TO_RAD = ARCSEC_TO_RAD / 1000.0
 
 EARTH_RATE_ECEF_RAD_S = np.array([0.0, 0.0, WGS84_OMEGA_RAD_S])
 EARTH_RATE_ECEF_RAD_S.setflags(write=False)

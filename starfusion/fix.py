@@ -32,6 +32,7 @@ import erfa
 import numpy as np
 
 from starfusion.camera import CameraModel
+from starfusion.earth import RAD_TO_ARCSEC
 from starfusion.errors import InputError
 from starfusion.reduction import ARCSEC_TO_RAD, site_from_icrs_zenith
 from starfusion.solvers.base import PlateSolution, PlateSolver
@@ -42,7 +43,6 @@ from starfusion.timeutil import as_utc_ns_array, astropy_time_from_utc_ns
 if TYPE_CHECKING:
     from starfusion.imageio import LoadedImage
 
-RAD_TO_ARCSEC = 1.0 / ARCSEC_TO_RAD
 
 
 @dataclass(frozen=True)

@@ -28,13 +28,13 @@ from functools import lru_cache
 import numpy as np
 from astropy.utils import iers as _astropy_iers
 
+from starfusion.earth import ARCSEC_TO_RAD
 from starfusion.errors import EarthOrientationWarning, TimeInputError
 
 # Offline by design: the bundled tables are the source; see module docstring.
 _astropy_iers.conf.auto_download = False
 _astropy_iers.conf.auto_max_age = None
 
-ARCSEC_TO_RAD = np.pi / (180.0 * 3600.0)
 # UTC is steered so that |UT1-UTC| < 0.9 s; uniform over that range.
 DUT1_SIGMA_UNKNOWN_S = 0.9 / np.sqrt(3.0)
 # UTC MJDs of the span a time is accepted in: UTC began on 1960-01-01; ERFA's

@@ -24,7 +24,8 @@ import erfa
 import numpy as np
 
 from starfusion import iers
-from starfusion.earth import WGS84_A_M, WGS84_F, meridian_radius_m, prime_vertical_radius_m  # noqa: F401 (re-exported)
+from starfusion.earth import (ARCSEC_TO_RAD, WGS84_A_M, WGS84_F, meridian_radius_m,  # noqa: F401 (re-exported)
+                              prime_vertical_radius_m)
 from starfusion.errors import InputError
 from starfusion.timeutil import as_utc_ns_array, astropy_time_from_utc_ns
 from starfusion.usno import site_from_icrs_zenith_usno
@@ -33,7 +34,6 @@ METHODS = ("rigorous", "usno")
 
 # d(ERA)/d(UT1), rad/s: longitude error per second of time error.
 EARTH_ROTATION_RAD_S = 2.0 * np.pi * 1.00273781191135448 / 86400.0
-ARCSEC_TO_RAD = np.pi / (180.0 * 3600.0)
 _CONVERGED_RAD = 1e-7 * ARCSEC_TO_RAD
 
 

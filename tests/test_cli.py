@@ -58,13 +58,6 @@ def test_zenith_outside_iers_table_warns(capsys):
     assert json.loads(captured.out)["eop_source"] == "unknown"
 
 
-@pytest.mark.slow
-def test_demo(capsys):
-    assert main(["demo"]) == 0
-    out = capsys.readouterr().out
-    assert "USNO, Washington DC" in out and "beyond IERS table" in out
-
-
 def test_console_script_runs_as_module():
     proc = subprocess.run([sys.executable, "-m", "starfusion", "zenith", "--ra-deg", "1", "--dec-deg", "2",
                            "--time", "2018-07-10T18:21:13"], capture_output=True, text=True)

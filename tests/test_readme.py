@@ -24,7 +24,10 @@ def test_readme_cli_lines_in_order(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     for line in CLI_LINES:
         assert main(shlex.split(line)) == 0, line
-        assert capsys.readouterr().out.strip(), line
+        out = capsys.readouterr().out
+        assert out.strip(), line
+        if line == "demo":  # its three parts: frames fixed, the sample flight fused, the reduction's cases
+            assert "USNO, Washington DC" in out and "beyond IERS table" in out and "smoothed" in out
 
 
 @pytest.mark.slow

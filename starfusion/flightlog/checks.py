@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from starfusion.earth import STANDARD_GRAVITY_M_S2
 from starfusion.flightlog.types import LOSS_KINDS, IssueKind, LogIssue
 
 from starfusion.timeutil import NS_PER_S
@@ -29,7 +30,6 @@ from starfusion.timeutil import NS_PER_S
 POSIX_2000_NS = 946_684_800 * NS_PER_S
 # 2000 deg/s, the largest full-scale range of common MEMS gyros.
 GYRO_MAX_PLAUSIBLE_RAD_S = 35.0
-STANDARD_GRAVITY_M_S2 = 9.80665
 MAX_INFO_INDICES = 1000
 
 

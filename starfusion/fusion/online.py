@@ -159,7 +159,7 @@ class OnlineEstimator:
         self._add_baro(0, t_ns, graph)
         self.backend.add(graph, values, stamps)
         self._last_state_cov = self._state_cov(0)
-        self._record(0, obs is not None)
+        self._record(0, frame_used=True)
         return True
 
     # -- each later keyframe -------------------------------------------------------------

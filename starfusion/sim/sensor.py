@@ -14,9 +14,9 @@ from functools import lru_cache
 import numpy as np
 
 from starfusion.camera import CameraModel
+from starfusion.earth import RAD_TO_ARCSEC
 from starfusion.errors import InputError
 
-ARCSEC_PER_RAD = 180.0 * 3600.0 / math.pi
 
 # Gaia DR3 G photometric zero point (Vega): G = -2.5 log10(e-/s) + 25.6874 for
 # Gaia's 0.7278 m^2 aperture, i.e. 2.58e10 e-/s/m^2 for G = 0 with Gaia's
@@ -99,7 +99,7 @@ class SensorModel:
 
     @property
     def plate_scale_arcsec_per_px(self) -> float:
-        return ARCSEC_PER_RAD / self.focal_px
+        return RAD_TO_ARCSEC / self.focal_px
 
     @property
     def output_scale(self) -> int:

@@ -35,7 +35,8 @@ from starfusion.camera import CameraModel  # noqa: E402
 from starfusion.catalog import StarCatalog, load_catalog  # noqa: E402
 from starfusion.errors import InputError, TimeInputError  # noqa: E402
 from starfusion.sim.psf import render_stamps  # noqa: E402
-from starfusion.sim.sensor import ARCSEC_PER_RAD, SensorModel, expose  # noqa: E402
+from starfusion.earth import RAD_TO_ARCSEC  # noqa: E402
+from starfusion.sim.sensor import SensorModel, expose  # noqa: E402
 from starfusion.timeutil import astropy_time_from_utc_ns  # noqa: E402
 
 # IERS conventional mean angular velocity of the Earth (rad/s).
@@ -538,7 +539,7 @@ def cloud_transmission_at(scene: SkyScene, width_px: int, height_px: int, x_px: 
 
 def sky_background_e_per_px_s(scene: SkyScene, camera: CameraModel, sensor: SensorModel) -> float:
     """Sky photo-electrons per pixel per second (uniform; solid angle of a central pixel)."""
-    pixel_arcsec2 = (ARCSEC_PER_RAD / camera.fx_px) * (ARCSEC_PER_RAD / camera.fy_px)
+    pixel_arcsec2 = (RAD_TO_ARCSEC / camera.fx_px) * (RAD_TO_ARCSEC / camera.fy_px)
     return float(sensor.zero_point_e_per_s * 10.0 ** (-0.4 * scene.sky_mag_per_arcsec2) * pixel_arcsec2)
 
 

@@ -43,10 +43,10 @@ from functools import cached_property
 import numpy as np
 
 from starfusion.catalog import StarCatalog
+from starfusion.earth import MAS_TO_RAD
 from starfusion.errors import InputError
 from starfusion.timeutil import as_utc_ns_array
 
-MAS_TO_RAD = np.pi / (180.0 * 3600.0 * 1000.0)
 # 2000-01-01T12:00:00 UTC as POSIX seconds (J2000.0 is that instant in TT; the
 # 64 s difference is 2e-6 yr and irrelevant to proper motion).
 _J2000_POSIX_S = 946_728_000.0

@@ -29,11 +29,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from starfusion.camera import CameraModel
+from starfusion.earth import RAD_TO_ARCSEC
 from starfusion.errors import InputError, StarfusionError
 from starfusion.stars import StarList
 from starfusion.strapdown import so3_exp
 
-RAD_TO_ARCSEC = 180.0 * 3600.0 / np.pi
 
 # Fewest matches for which a parameter is fitted at all (below, it is held):
 # focal scale and k1 need stars spread over the field to separate from the
