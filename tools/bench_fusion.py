@@ -345,7 +345,7 @@ def causal_floor(tmp, grade, seed, minutes):
     w = np.diff(edges) / T
     floor, online = math.sqrt(np.sum(w * r[:, 1] ** 2)), math.sqrt(np.sum(w * r[:, 3] ** 2))
     print(f"  over the flight (each time weighted by its interval): batch over [0, t] {floor:.0f} m, online {online:.0f} m "
-          f"(ratio {online / floor:.2f}); online RMS over every state {rms(hz_on):.0f} m (issue 5: online 200 m, tactical)")
+          f"(ratio {online / floor:.2f}); online RMS over every state {rms(hz_on):.0f} m (target: online 200 m, tactical)")
     return floor, online
 
 
