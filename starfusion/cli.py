@@ -196,7 +196,8 @@ def _add_fix(sub) -> None:
         "longitude with a covariance. Exit status 0 = every frame fixed, 1 = a frame was refused, 2 = bad input.",
     )
     p.add_argument("image", nargs="?", help="FITS, PNG or TIFF frame")
-    p.add_argument("--manifest", help="CSV with columns image,utc,focal_px[,cx,cy,up_x,up_y,up_z]; one JSON line per row")
+    p.add_argument("--manifest", help="CSV with columns image,utc,focal_px[,cx,cy,up_x,up_y,up_z,"
+                   "rate_x_deg_s,rate_y_deg_s,rate_z_deg_s,exposure_s]; one JSON line per row")
     p.add_argument("--time", help="mid-exposure UTC with a zone, e.g. 2018-07-10T18:21:13.25Z")
     p.add_argument("--focal-px", type=float, help="focal length in pixels (focal_mm / pixel_mm)")
     p.add_argument("--cx-px", type=float, default=None, help="principal point column, px (default image centre)")
@@ -206,6 +207,10 @@ def _add_fix(sub) -> None:
     p.add_argument("--up", default="0,0,1", help="zenith direction in the camera frame (default 0,0,1: level, looking up)")
     p.add_argument("--sigma-up-arcsec", type=float, default=0.0, help="1-sigma of the vertical per axis (default 0)")
     p.add_argument("--time-sigma-s", type=float, default=0.001, help="1-sigma of the time stamp (default 0.001 s)")
+    p.add_argument("--rate-deg-s", default=None,
+                   help="the camera's rotation rate during the exposure, X,Y,Z deg/s in the camera frame (a gyro's, "
+                        "inertial): stars smeared into trails are found and measured at mid-exposure; needs --exposure-s")
+    p.add_argument("--exposure-s", type=float, default=None, help="exposure time, s (with --rate-deg-s)")
     p.add_argument("--height-m", type=float, default=0.0, help="height above the ellipsoid")
     p.add_argument("--pressure-hpa", type=float, default=None,
                    help="air pressure for refraction of the stars (default standard at --height-m; 0 = none)")
@@ -239,7 +244,21 @@ def _camera_for(image_path: str, focal_px, cx, cy, dist, camera_file):
     return loaded, CameraModel.from_focal(loaded.width_px, loaded.height_px, focal_px, cx, cy, dist or (0.0,) * 5)
 
 
-def _fix_one(image_path, t_text, focal_px, cx, cy, up_text, dist, args):
+def _motion(rate_text: str | None, exposure_s: float | None):
+    """--rate-deg-s X,Y,Z and --exposure-s as a CameraMotion (None without a rate)."""
+    from starfusion.errors import InputError
+    from starfusion.smear import CameraMotion
+
+    if rate_text is None:
+        if exposure_s is not None:
+            raise InputError("--exposure-s is used with --rate-deg-s: pass the camera's rate too (or leave both out)")
+        return None
+    if exposure_s is None:
+        raise InputError("--rate-deg-s needs the exposure time: pass --exposure-s SECONDS")
+    return CameraMotion(tuple(math.radians(v) for v in _floats(rate_text, (3,), "--rate-deg-s")), exposure_s)
+
+
+def _fix_one(image_path, t_text, focal_px, cx, cy, up_text, dist, args, motion=None):
     from starfusion.fix import default_solver, zenith_fix
     from starfusion.timeutil import parse_utc_ns
 
@@ -252,7 +271,7 @@ def _fix_one(image_path, t_text, focal_px, cx, cy, up_text, dist, args):
     fix = zenith_fix(
         loaded, t_ns, cam, up_cam=up,
         sigma_up_arcsec=args.sigma_up_arcsec, height_m=args.height_m, solver=default_solver(args.solver),
-        options=_fix_options(args),
+        options=_fix_options(args), motion=motion,
     )
     out = fix.to_dict()
     out["solve_time_ms"] = (_time.perf_counter() - t0) * 1e3  # from the file, decode included
@@ -269,7 +288,9 @@ def _cmd_fix(args) -> int:
     if not args.image or not args.time:
         raise InputError("pass IMAGE --time UTC --focal-px F (or --manifest FILE.csv)")
     dist = _floats(args.dist, (4, 5), "--dist") if args.dist else None
-    out = {"image": args.image, **_fix_one(args.image, args.time, args.focal_px, args.cx_px, args.cy_px, args.up, dist, args)}
+    motion = _motion(args.rate_deg_s, args.exposure_s)
+    out = {"image": args.image,
+           **_fix_one(args.image, args.time, args.focal_px, args.cx_px, args.cy_px, args.up, dist, args, motion)}
     if args.json:
         print(json.dumps(out))
     elif out["status"] == "ok":
@@ -340,8 +361,12 @@ def _cmd_fix_manifest(args) -> int:
         try:
             up = [_row_float(row, k) for k in ("up_x", "up_y", "up_z")]
             up_text = args.up if all(v is None for v in up) else ",".join(str(v) for v in up)
+            rate = [_row_float(row, k) for k in ("rate_x_deg_s", "rate_y_deg_s", "rate_z_deg_s")]
+            rate_text = args.rate_deg_s if all(v is None for v in rate) else ",".join(str(v) for v in rate)
+            exposure = _row_float(row, "exposure_s")
+            motion = _motion(rate_text, args.exposure_s if exposure is None else exposure)
             out = _fix_one(image_path, (row.get("utc") or "").strip(), _row_float(row, "focal_px"), _row_float(row, "cx"),
-                           _row_float(row, "cy"), up_text, None, args)
+                           _row_float(row, "cy"), up_text, None, args, motion)
         except (StarfusionError, ValueError) as exc:
             out = {"status": "refused", "reason": f"manifest line {i}: {exc}"}
         record = {"image": image, **{k: None for k in MANIFEST_OUTPUT}, **out}

@@ -120,7 +120,8 @@ SAMPLE_FLIGHT = Path(__file__).resolve().parents[1] / "datasets" / "sample_fligh
 def run_sample_flight(out: TextIO, out_dir: Path, every: int = 10) -> list[float]:
     """Simulate the sample flight (datasets/sample_flight.json) and fix some of its frames."""
     from starfusion.flightlog import read_flight_log
-    from starfusion.fix import zenith_fix
+    from starfusion.fix import FixOptions, default_solver
+    from starfusion.logfix import fix_frame
     from starfusion.sim.simulate import config_from_json, simulate_flight, truth_at
 
     cfg = config_from_json(SAMPLE_FLIGHT)
@@ -132,18 +133,22 @@ def run_sample_flight(out: TextIO, out_dir: Path, every: int = 10) -> list[float
               f"{s.file_size_bytes / 1e6:.0f} MB in {s.wall_time_s:.1f} s ({s.real_time_factor:.1f}x real time)\n")
     log = read_flight_log(path)
     camera = log.camera_info.to_camera_model()
+    body_R_cam = log.transform("body", "star_camera").parent_R_child
+    solver = default_solver()
     errors, refused = [], []
     for frame in log.frames():
         if frame.index % every:
             continue
-        lat, lon, _, up_cam = truth_at(log, frame.t_ns)
-        fix = zenith_fix(frame.image, frame.t_ns, camera, up_cam=up_cam)
+        lat, lon, _, _ = truth_at(log, frame.t_ns)
+        # as fix-log --vertical truth does: the gyro's motion over the exposure, the barometer's air
+        fix = fix_frame(log, frame, camera, body_R_cam, vertical="truth", sigma_up_arcsec=0.0, solver=solver,
+                        options=FixOptions(time_sigma_s=0.0))
         if fix.ok:
             en, ee = north_east_error_m(lat, lon, fix.latitude_deg, fix.longitude_deg)
             errors.append(float(np.hypot(en, ee)))
         else:
             refused.append(f"frame {frame.index}: {fix.reason}")
-    out.write(f"  zenith fixes of every {every}th frame with the true vertical: {len(errors)} fixed, errors "
+    out.write(f"  zenith fixes of every {every}th frame with the true vertical and the gyro: {len(errors)} fixed, errors "
               + ", ".join(f"{e:.0f}" for e in errors) + " m (2x2 binned frames: ~1\" = 30 m)\n")
     for r in refused:
         out.write(f"  refused {r}\n")

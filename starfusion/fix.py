@@ -41,6 +41,7 @@ from starfusion.strapdown import skew, so3_exp
 from starfusion.timeutil import as_utc_ns_array, astropy_time_from_utc_ns
 
 if TYPE_CHECKING:
+    from starfusion.smear import CameraMotion
     from starfusion.imageio import LoadedImage
 
 
@@ -249,6 +250,15 @@ def observed_directions(plate: PlateSolution, t_utc_ns: int, up_cam: np.ndarray,
     return dirs_cirs, cirs_R_cam, astrom
 
 
+def _max_rmse_arcsec(options: FixOptions, stars: StarList, rows: np.ndarray, fx_px: float) -> float:
+    """The fit-residual limit: ``options.max_rmse_arcsec``, or for trails (stated covariances, long
+    along the trail) three times the RMS those covariances predict, if larger."""
+    if stars.cov_px2 is None or len(rows) == 0:
+        return options.max_rmse_arcsec
+    expected_px = float(np.sqrt(np.mean(np.trace(stars.cov_px2[rows], axis1=1, axis2=2))))
+    return max(options.max_rmse_arcsec, 3.0 * expected_px / fx_px * RAD_TO_ARCSEC)
+
+
 def fix_from_plate(
     plate: PlateSolution,
     stars: StarList,
@@ -260,8 +270,15 @@ def fix_from_plate(
     height_m: float = 0.0,
     options: FixOptions = FixOptions(),
     t0: float | None = None,
+    motion: "CameraMotion | None" = None,
+    trails: bool = False,
 ) -> ZenithFix:
-    """The fix from a plate solution: apparent-place refit, zenith, reduction, covariance."""
+    """The fix from a plate solution: apparent-place refit, zenith, reduction, covariance.
+
+    motion: the camera's rotation during the exposure; its uncertainty (the mid-exposure attitude
+    from trails measured by their ends, ``trails``, or from point sources) and the time stamp's
+    (the vertical turns by the rate times the stamp's error) enter the covariance.
+    """
     from starfusion.solvers.refit import RefitError, RefitOptions, fit_matched_stars
 
     t0 = time.perf_counter() if t0 is None else t0
@@ -280,7 +297,7 @@ def fix_from_plate(
     observed_cirs, cirs_R_cam, astrom = observed_directions(plate, t_utc_ns, up, options.atmosphere)
     idx = plate.matched_star_index
     xy = stars.xy_px[idx]
-    sig = stars.sigma_px[idx]
+    sig = (stars.sigma_px if stars.cov_px2 is None else stars.cov_px2)[idx]
     refit = RefitOptions(fit_focal=True, fit_k1="k1" in plate.fitted_parameters, fit_k2="k2" in plate.fitted_parameters)
     try:
         fit = fit_matched_stars(xy, sig, observed_cirs, plate.camera, cirs_R_cam, options=refit)
@@ -300,9 +317,10 @@ def fix_from_plate(
             f"the stars fit a focal length of {fit.camera.fx_px:.1f} px, {100 * focal_change:+.1f}% from the given "
             f"{camera.fx_px:.1f} px: pass the right focal length (or run starfusion calibrate)", t_utc_ns, t0, **common,
         )
-    if rmse_arcsec > options.max_rmse_arcsec:
+    max_rmse = _max_rmse_arcsec(options, stars, idx[fit.inlier], fit.camera.fx_px)
+    if rmse_arcsec > max_rmse:
         return _refused(
-            f"final fit residual {rmse_arcsec:.1f}\" RMS exceeds {options.max_rmse_arcsec}\": wrong focal length, "
+            f"final fit residual {rmse_arcsec:.1f}\" RMS exceeds {max_rmse:.1f}\": wrong focal length, "
             "strong uncorrected distortion or a false match", t_utc_ns, t0, **common,
         )
 
@@ -311,7 +329,10 @@ def fix_from_plate(
     ux = skew(up)
     basis = _ne_basis(zen_cirs)
     to_ne = (cirs_R_cam.T @ basis).T * RAD_TO_ARCSEC  # camera-frame small angles -> N/E arcsec
-    cov_plate_ne = to_ne @ (ux @ fit.cov[:3, :3] @ ux.T) @ to_ne.T
+    attitude_cov = np.asarray(fit.cov[:3, :3], dtype=np.float64)
+    if motion is not None:
+        attitude_cov = attitude_cov + motion.path_attitude_cov_rad2(trails=trails)
+    cov_plate_ne = to_ne @ (ux @ attitude_cov @ ux.T) @ to_ne.T
     plate_sigma = float(np.sqrt(np.max(np.linalg.eigvalsh(cov_plate_ne))))
     # the check is on the stars' part alone: the vertical's sigma is the caller's to state
     if plate_sigma > options.max_zenith_sigma_arcsec:
@@ -320,6 +341,10 @@ def fix_from_plate(
             f"{options.max_zenith_sigma_arcsec}\"", t_utc_ns, t0, **common
         )
     cov_up = (sigma_up_arcsec * ARCSEC_TO_RAD) ** 2 * (np.eye(3) - np.outer(up, up))
+    if motion is not None:
+        # a stamp off by dt takes the vertical where the camera had turned on by rate x dt
+        turn = np.cross(motion.rate_cam_rad_s, up)
+        cov_up = cov_up + options.time_sigma_s**2 * np.outer(turn, turn)
     cov_ne_arcsec2 = cov_plate_ne + to_ne @ cov_up @ to_ne.T
     zenith_sigma = float(np.sqrt(np.max(np.linalg.eigvalsh(cov_ne_arcsec2))))
     rz, dz = _radec(zen_cirs)
@@ -342,7 +367,7 @@ def fix_from_plate(
         eop_source=str(pos.eop_source),
         solve_time_ms=(time.perf_counter() - t0) * 1e3,
         ecef_R_cam=ecef_R_cam,
-        attitude_cov_cam_rad2=np.asarray(fit.cov[:3, :3], dtype=np.float64),
+        attitude_cov_cam_rad2=attitude_cov,
         **common,
     )
 
@@ -377,6 +402,7 @@ def zenith_fix(
     height_m: float = 0.0,
     solver: PlateSolver | None = None,
     options: FixOptions = FixOptions(),
+    motion: "CameraMotion | None" = None,
 ) -> ZenithFix:
     """Fix from one frame. ``image``: a 2-D array (ADU), a ``LoadedImage`` or a FITS/PNG/TIFF file, path or bytes.
 
@@ -384,9 +410,17 @@ def zenith_fix(
     (docs/conventions.md); its size must match the image. up_cam: zenith in
     the camera frame; sigma_up_arcsec: its 1-sigma per axis (0 = exact).
     solver: a ``PlateSolver`` (default ``default_solver()``, tetra3rs).
+    motion: the camera's rotation during the exposure (``starfusion.smear.CameraMotion``,
+    e.g. from the gyro): trails of ``smear.MIN_TRAIL_PX`` or more are found and
+    measured at mid-exposure by ``smear.detect_trails``; None: a still camera.
     """
     from starfusion.detect import assess_frame, detect_stars
     from starfusion.imageio import LoadedImage, as_image, read_image
+    from starfusion.smear import (MIN_TRAIL_PX, TRAIL_MIN_SNR, CameraMotion, MotionMismatch, detect_trails,
+                                   refit_short_trails)
+
+    if motion is not None and not isinstance(motion, CameraMotion):
+        raise InputError(f"motion is {type(motion).__name__}: pass a starfusion.smear.CameraMotion or None")
 
     t0 = time.perf_counter()
     t_utc_ns = int(as_utc_ns_array(t_utc_ns))
@@ -402,14 +436,35 @@ def zenith_fix(
             f"image is {loaded.width_px}x{loaded.height_px} px but the camera model is "
             f"{camera.width_px}x{camera.height_px}: pass the intrinsics of this image"
         )
-    stars = detect_stars(loaded.pixels, saturation_adu=loaded.saturation_adu)
-    quality = assess_frame(stars, saturation_adu=loaded.saturation_adu, min_good_stars=options.min_stars_matched)
+    trails = motion is not None and motion.trail_length_px(camera) >= MIN_TRAIL_PX
+    trail_reason = None
+    if trails:
+        try:
+            stars = detect_trails(loaded.pixels, camera, motion, saturation_adu=loaded.saturation_adu)
+        except MotionMismatch as exc:
+            trail_reason = str(exc)
+        else:
+            quality = assess_frame(stars, saturation_adu=loaded.saturation_adu, min_good_stars=options.min_stars_matched,
+                                   min_snr=TRAIL_MIN_SNR)
+            trail_reason = None if quality.usable else quality.reason
+        if trail_reason is not None:
+            # no trails where the rate puts them: the rate may be a gyro's bias (consumer MEMS: 0.5 deg/s)
+            # on a still camera, so the frame is tried as still (a smeared one is then refused as before)
+            trails, motion = False, None
+    if not trails:
+        stars = detect_stars(loaded.pixels, saturation_adu=loaded.saturation_adu)
+        if motion is not None:
+            stars = refit_short_trails(loaded.pixels, stars, camera, motion, saturation_adu=loaded.saturation_adu)
+    quality = assess_frame(stars, saturation_adu=loaded.saturation_adu, min_good_stars=options.min_stars_matched,
+                           min_snr=TRAIL_MIN_SNR if trails else 10.0)
     if not quality.usable:
-        return _refused(quality.reason, t_utc_ns, t0, stars_detected=len(stars), stars=stars)
+        reason = quality.reason if trail_reason is None else f"{trail_reason}; as a still frame: {quality.reason}"
+        return _refused(reason, t_utc_ns, t0, stars_detected=len(stars), stars=stars)
     solver = default_solver() if solver is None else solver
     plate = solver.solve(stars, camera, t_utc_ns)
     fix = fix_from_plate(
-        plate, stars, t_utc_ns, camera, up_cam=up, sigma_up_arcsec=sigma_up_arcsec, height_m=height_m, options=options, t0=t0
+        plate, stars, t_utc_ns, camera, up_cam=up, sigma_up_arcsec=sigma_up_arcsec, height_m=height_m, options=options, t0=t0,
+        motion=motion, trails=trails,
     )
     return replace(fix, stars=stars)
 

@@ -15,6 +15,8 @@ class StarList:
     top-left pixel). sigma_px: 1-sigma centroid uncertainty per axis.
     flux_adu: background-subtracted integrated flux. snr: flux over its noise.
     saturated: the star has pixels at or above the saturation level.
+    cov_px2: (N, 2, 2) full position covariance where it is not round (a
+    star trail: long along the trail, short across it); None: sigma_px per axis.
     """
 
     x_px: np.ndarray
@@ -27,6 +29,7 @@ class StarList:
     height_px: int
     background_adu: float
     background_sigma_adu: float
+    cov_px2: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(len(self.x_px))
@@ -34,3 +37,10 @@ class StarList:
     @property
     def xy_px(self) -> np.ndarray:
         return np.column_stack((self.x_px, self.y_px))
+
+    def position_cov_px2(self) -> np.ndarray:
+        """(N, 2, 2) position covariance of every star (round from sigma_px unless cov_px2 is given)."""
+        if self.cov_px2 is not None:
+            return np.asarray(self.cov_px2, dtype=np.float64)
+        s2 = np.asarray(self.sigma_px, dtype=np.float64) ** 2
+        return s2[:, None, None] * np.eye(2)[None]

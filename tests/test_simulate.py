@@ -86,3 +86,81 @@ def test_bad_config():
         SimulationConfig(frame_rate_hz=4.0, exposure_s=0.5)
     with pytest.raises(InputError, match="binning"):
         SimulationConfig(binning=3)
+
+
+def test_camera_motion_and_air_of_a_frame_from_the_log(flight):
+    # the gyro gives the camera's rate during each exposure; the barometer the air for refraction
+    from starfusion.fix import FixOptions
+    from starfusion.logfix import camera_motion, frame_options
+    from starfusion.sim.simulate import _rotvec_of
+    from starfusion.sim.imu import imu_grade
+    from starfusion.strapdown import so3_exp as _rotvec_matrix
+
+    cfg, summary, log = flight
+    body_R_cam = log.transform("body", "star_camera").parent_R_child
+    tr = log.truth
+    for k in (2, 5):
+        frame = log.frame(k)
+        motion = camera_motion(log, frame, body_R_cam)
+        i = int(np.argmin(np.abs(tr.t_ns - frame.t_ns)))
+        dt = (tr.t_ns[i + 1] - tr.t_ns[i - 1]) / 1e9
+        rel = _rotvec_of((tr.ecef_R_body[i - 1].T @ tr.ecef_R_body[i + 1])[None])[0] / dt
+        truth_rate_body = rel + tr.ecef_R_body[i].T @ earth.EARTH_RATE_ECEF_RAD_S  # inertial, as a gyro reads
+        # agreement to the gyro's noise and the rate's change over the 0.2 s of the difference
+        assert np.degrees(np.linalg.norm(body_R_cam @ motion.rate_cam_rad_s - truth_rate_body)) < 0.05
+        assert motion.source == "gyro" and motion.exposure_s == cfg.exposure_s and motion.angle_random_walk_rad_rt_s > 0
+        # the integrated path: the camera's inertial turn between two truth samples inside the exposure
+        ta, tb = ((tr.t_ns[j] - frame.t_ns) / 1e9 for j in (i - 2, i + 2))
+        Ra, Rb = motion.rotations(np.array([ta, tb]))
+        cam = tr.ecef_R_body[[i - 2, i + 2]] @ body_R_cam
+        turn_earth = _rotvec_matrix(earth.EARTH_RATE_ECEF_RAD_S * (tb - ta))  # ECEF turns in inertial space
+        truth_rel = cam[0].T @ turn_earth @ cam[1]
+        # to the gyro's noise (angle random walk, 0.15 deg/rt h: 5.7" per axis over 0.4 s) and bias (10 deg/h)
+        grade = imu_grade("tactical")
+        assert motion.angle_random_walk_rad_rt_s == pytest.approx(grade.gyro_noise_rad_s_rt_hz, rel=0.2)
+        walk = grade.gyro_noise_rad_s_rt_hz * np.sqrt(3.0 * (tb - ta))  # 3-axis 1-sigma norm
+        bias = 3.0 * grade.gyro_turn_on_bias_rad_s * np.sqrt(3.0) * (tb - ta)
+        assert np.linalg.norm(_rotvec_of((truth_rel.T @ Ra.T @ Rb)[None])[0]) < 4.0 * walk + bias
+        lat, lon, h, _ = truth_at(log, frame.t_ns)
+        air = frame_options(log, frame.t_ns, FixOptions()).atmosphere
+        # the barometer's pressure: the standard atmosphere at the true height, within its weather offset (30 m)
+        assert air.pressure_hpa == pytest.approx(1013.25 * np.exp(-h / 8434.5), rel=0.01)
+    assert frame_options(log, frame.t_ns, FixOptions(atmosphere=type(air)(pressure_hpa=0.0))).atmosphere.pressure_hpa == 0.0
+
+
+def test_render_workers_die_of_the_pools_sigterm():
+    # the pool ends its forked workers with SIGTERM; the command's handler (inherited) must not outlive the fork
+    import multiprocessing as mp
+    import signal
+
+    from starfusion.sim.simulate import _pool_worker_init
+
+    def probe(q):
+        signal.signal(signal.SIGTERM, lambda *_: None)  # as the command's handler would be
+        _pool_worker_init(None, None)
+        q.put((signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)))
+
+    ctx = mp.get_context("fork")
+    q = ctx.Queue()
+    p = ctx.Process(target=probe, args=(q,))
+    p.start()
+    term, intr = q.get(timeout=30)
+    p.join(30)
+    assert term == signal.SIG_DFL and intr == signal.SIG_IGN
+
+
+def test_accelerometer_vertical_is_refused_in_a_turn(flight, monkeypatch):
+    # a turn's centripetal acceleration tilts the accelerometer's vertical far beyond its 1 mg sigma
+    from dataclasses import replace
+
+    import starfusion.logfix as logfix
+    from starfusion.fix import FixOptions
+
+    _, _, log = flight
+    body_R_cam = log.transform("body", "star_camera").parent_R_child
+    frame = log.frame(2)
+    still = logfix.camera_motion(log, frame, body_R_cam)
+    monkeypatch.setattr(logfix, "camera_motion", lambda *a: replace(still, rate_cam_rad_s=np.radians([0.0, 0.0, 3.0])))
+    fix = logfix.fix_frame(log, frame, log.camera_info.to_camera_model(), body_R_cam, vertical="accelerometer",
+                           sigma_up_arcsec=206.0, solver=None, options=FixOptions())
+    assert not fix.ok and "turning at 3.0 deg/s" in fix.reason and "--vertical truth" in fix.reason

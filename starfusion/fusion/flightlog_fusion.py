@@ -64,7 +64,8 @@ def fuse_flight_log(log, config: FusionConfig = FusionConfig(), *, smooth: bool 
     carry their reason). on_state(t_ns, position_ecef_m, cov_ecef_m2): each
     online state as it is estimated (``FusionOutput.online_state``).
     """
-    from starfusion.fix import default_solver, zenith_fix
+    from starfusion.fix import FixOptions, default_solver, zenith_fix
+    from starfusion.logfix import camera_motion, frame_options
 
     if log.camera_info is None:
         raise InputError("the log has no /star_camera/camera_info: the camera intrinsics are needed")
@@ -88,7 +89,8 @@ def fuse_flight_log(log, config: FusionConfig = FusionConfig(), *, smooth: bool 
         last_frame.clear()
         last_frame[i] = frame
         up = np.array([0.0, 0.0, 1.0]) if up_cam is None else up_cam
-        fix = zenith_fix(frame.image, frame.t_ns, camera, up_cam=up, solver=solver)
+        fix = zenith_fix(frame.image, frame.t_ns, camera, up_cam=up, solver=solver,
+                         options=frame_options(log, frame.t_ns, FixOptions()), motion=camera_motion(log, frame, body_R_cam))
         fixes[i] = fix
         if not fix.ok or fix.ecef_R_cam is None:
             return None

@@ -196,6 +196,18 @@ def _worker_init(camera, sensor):
     _WORKER["sensor"] = sensor
 
 
+def _pool_worker_init(camera, sensor):
+    """A render worker: forked, it inherits the command's SIGTERM handler (which raises
+    KeyboardInterrupt so that outputs are closed), but the pool ends its workers with SIGTERM and
+    waits for them to die (with the handler a worker could survive it, and the pool hung at the end
+    of a flight); Ctrl-C is the parent's to handle."""
+    import signal
+
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _worker_init(camera, sensor)
+
+
 def _frame_scene(cfg: SimulationConfig, traj, mount, t_s: float, t_ns: int, clouded: bool) -> dict:
     truth = traj.sample(np.array([t_s]))
     lat, lon, h = float(truth.latitude_deg[0]), float(truth.longitude_deg[0]), float(truth.height_m[0])
@@ -210,11 +222,41 @@ def _frame_scene(cfg: SimulationConfig, traj, mount, t_s: float, t_ns: int, clou
     kwargs = dict(
         t_utc_ns=int(t_ns), latitude_deg=lat_astro, longitude_deg=(lon_astro + 180.0) % 360.0 - 180.0, height_m=h,
         enu_R_cam=enu_R_cam, exposure_s=cfg.exposure_s, angular_velocity_cam_rad_s=omega_cam,
+        rotation_path_cam_rad=_camera_path(traj, mount, t_s, cfg.exposure_s),
         pressure_hpa=1013.25 * math.exp(-max(h, 0.0) / 8434.5),
     )
     if clouded:
         kwargs.update(cloud_cover_fraction=1.0, cloud_transmission=0.003)
     return kwargs
+
+
+# Attitude samples across one exposure for the renderer (linear in between): 16 steps follow a roll into
+# a turn (rate changing over ~1 s) to a few arcseconds.
+_PATH_SAMPLES = 17
+
+
+def _camera_path(traj, mount, t_s: float, exposure_s: float) -> np.ndarray:
+    """The camera's true rotation relative to the ground from mid-exposure to _PATH_SAMPLES times
+    across the exposure (rotation vectors in the mid-exposure camera frame; SkyScene.rotation_path_cam_rad)."""
+    taus = np.linspace(-0.5, 0.5, _PATH_SAMPLES) * exposure_s
+    s = traj.sample(t_s + taus)
+    ecef_R_cam = s.ecef_R_body @ mount.body_R_cam
+    mid = ecef_R_cam[_PATH_SAMPLES // 2]
+    # the ground (ECEF) turns with the Earth; the renderer adds the sky's diurnal motion itself
+    rel = np.einsum("ji,kjl->kil", mid, ecef_R_cam)  # cam(0) <- cam(t), relative to ECEF
+    path = _rotvec_of(rel)
+    path[_PATH_SAMPLES // 2] = 0.0
+    return path
+
+
+def _rotvec_of(R: np.ndarray) -> np.ndarray:
+    """Rotation vectors of (K, 3, 3) rotations (angles below pi)."""
+    c = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.arccos(c)
+    axis = np.stack((R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]), axis=1)
+    s = np.sin(angle)
+    scale = np.where(s > 1e-12, angle / (2.0 * np.where(s > 1e-12, s, 1.0)), 0.5)
+    return axis * scale[:, None]
 
 
 def _baro_samples(cfg: SimulationConfig, traj, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -334,7 +376,7 @@ def simulate_flight(config: SimulationConfig, path: str | os.PathLike, *, progre
         if cfg.workers > 1 and len(t_frames) > 1:
             import multiprocessing as mp
 
-            pool = mp.get_context("fork").Pool(int(cfg.workers), initializer=_worker_init, initargs=(camera, sensor))
+            pool = mp.get_context("fork").Pool(int(cfg.workers), initializer=_pool_worker_init, initargs=(camera, sensor))
             images = pool.imap(_render_job, jobs, chunksize=1)
         else:
             pool = None

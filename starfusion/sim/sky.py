@@ -44,6 +44,8 @@ EARTH_ROTATION_RAD_S = 7.292115e-5
 # Longest step of a trail between two rendered sub-step positions.
 _MAX_SUBSTEP_PX = 0.25
 _MAX_SUBSTEPS = 1000
+# Positions per exposure averaged for a path that is not a constant rate (see _geometry).
+_MIN_PATH_SAMPLES = 9
 # Extra cone radius for the catalogue cull: refraction at the horizon (~0.6 deg),
 # aberration differences across the field, proper motion over decades.
 _CULL_MARGIN_RAD = math.radians(1.0)
@@ -110,8 +112,14 @@ class SkyScene:
     pressure_hpa: 0 switches refraction off; temperature_C, relative_humidity
       (0..1) and wavelength_um feed astropy's (ERFA) refraction model.
     angular_velocity_cam_rad_s: camera angular velocity in the camera frame,
-      constant over the exposure (star trails); the sky's diurnal motion is
-      always included.
+      relative to the ground, constant over the exposure (star trails); the
+      sky's diurnal motion is always included.
+    rotation_path_cam_rad: (K, 3), K odd >= 3, replaces the constant rate: the
+      camera's rotation (rotation vectors, camera frame at mid-exposure,
+      relative to the ground) from mid-exposure to K equally spaced times
+      from the exposure's start to its end (middle row zero); linear in
+      between. A simulated flight passes its true attitude here (a rate that
+      changes during the exposure: gusts, a roll into a turn).
     sky_mag_per_arcsec2: sky background (21 dark site, ~18 suburb, ~12
       twilight, ~4 daylight).
     extinction_mag_per_airmass: starlight lost per airmass (Kasten-Young).
@@ -131,6 +139,7 @@ class SkyScene:
     relative_humidity: float = 0.5
     wavelength_um: float = 0.6
     angular_velocity_cam_rad_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    rotation_path_cam_rad: np.ndarray | None = None
     sky_mag_per_arcsec2: float = 21.0
     extinction_mag_per_airmass: float = 0.2
     cloud_cover_fraction: float = 0.0
@@ -185,6 +194,16 @@ class SkyScene:
             raise InputError(f"angular_velocity_cam_rad_s has norm {np.linalg.norm(w):.3g} rad/s: pass at most 10 rad/s")
         w.setflags(write=False)
         set_("angular_velocity_cam_rad_s", w)
+        if self.rotation_path_cam_rad is not None:
+            path = np.array(self.rotation_path_cam_rad, dtype=np.float64, copy=True)
+            if path.ndim != 2 or path.shape[1] != 3 or path.shape[0] < 3 or path.shape[0] % 2 == 0:
+                raise InputError(f"rotation_path_cam_rad has shape {path.shape}: pass (K, 3) rotation vectors, K odd >= 3")
+            if not np.all(np.isfinite(path)) or float(np.max(np.abs(path[path.shape[0] // 2]))) > 1e-9:
+                raise InputError("rotation_path_cam_rad: pass finite rotation vectors with the middle row zero (mid-exposure)")
+            if float(np.max(np.linalg.norm(path, axis=1))) > 5.0 * self.exposure_s:
+                raise InputError("rotation_path_cam_rad turns by more than 10 rad/s on average: pass rad, not deg")
+            path.setflags(write=False)
+            set_("rotation_path_cam_rad", path)
 
     @property
     def up_cam(self) -> np.ndarray:
@@ -390,7 +409,10 @@ def _geometry(
     lat = math.radians(scene.latitude_deg)
     pole_enu = np.array([0.0, math.cos(lat), math.sin(lat)])  # Earth's rotation axis seen from the site
     omega_enu = EARTH_ROTATION_RAD_S * pole_enu if with_motion else np.zeros(3)
-    smear_rad = (float(np.linalg.norm(omega_cam)) + float(np.linalg.norm(omega_enu))) * t_half
+    path = scene.rotation_path_cam_rad if with_motion else None
+    path_taus = None if path is None else np.linspace(-t_half, t_half, len(path))
+    turn_rad = float(np.linalg.norm(omega_cam)) * t_half if path is None else float(np.max(np.linalg.norm(path, axis=1)))
+    smear_rad = turn_rad + float(np.linalg.norm(omega_enu)) * t_half
 
     # One astropy call for the zenith, the boresight and a 5x5 grid of field rays.
     gx, gy = np.meshgrid(np.linspace(0, w - 1, 5), np.linspace(0, h - 1, 5))
@@ -450,7 +472,11 @@ def _geometry(
     # and the sky turns by -omega_enu about the Earth's axis (ENU frame):
     # v_cam(t) = Exp(-omega_cam t) enu_R_cam^T Exp(-omega_enu t) v_enu(0).
     def cam_rotation(t_s: float) -> np.ndarray:
-        return _rotvec_matrix(-omega_cam * t_s) @ r_enu.T @ _rotvec_matrix(-omega_enu * t_s)
+        if path is None:
+            turn = omega_cam * t_s
+        else:
+            turn = np.array([np.interp(t_s, path_taus, path[:, k]) for k in range(3)])
+        return _rotvec_matrix(-turn) @ r_enu.T @ _rotvec_matrix(-omega_enu * t_s)
 
     keep = alt > 0.0  # the ground hides stars below the horizon
     x_mid, y_mid, ok_mid = _project(camera, v_enu @ r_enu, r_max_norm)
@@ -469,13 +495,23 @@ def _geometry(
         n_sub = 1
     idx = np.flatnonzero(keep)
     v_keep = v_enu[idx]
-    if n_sub == 1:
+    # A rate that changes during the exposure (a given path) moves even a short trail's light centroid
+    # off its mid-exposure position (by alpha T^2 / 24: 3" at 0.1 deg/s^2 over 0.5 s), so each sub-step
+    # is the mean of `fine` positions over its slice, not the slice's mid-point (the quadratic term's
+    # error falls as 1/(n_sub fine)^2). A constant rate's straight, uniform trail needs no such care.
+    fine = max(1, math.ceil(_MIN_PATH_SAMPLES / n_sub)) if path is not None else 1
+    if n_sub == 1 and fine == 1:
         x_sub, y_sub = x_mid[idx, None], y_mid[idx, None]
     else:
         # Mid-points of K equal slices of the exposure, symmetric about mid-exposure.
-        taus = ((np.arange(n_sub) + 0.5) / n_sub - 0.5) * scene.exposure_s
+        k_all = n_sub * fine
+        taus = ((np.arange(k_all) + 0.5) / k_all - 0.5) * scene.exposure_s
         v_sub = np.stack([v_keep @ cam_rotation(t).T for t in taus], axis=1)  # (N, K, 3)
         x_sub, y_sub, ok_sub = _project(camera, v_sub, r_max_norm)
+        if fine > 1:
+            x_sub = x_sub.reshape(len(idx), n_sub, fine).mean(axis=2)
+            y_sub = y_sub.reshape(len(idx), n_sub, fine).mean(axis=2)
+            ok_sub = ok_sub.reshape(len(idx), n_sub, fine).all(axis=2)
         good = ok_sub.all(axis=1)
         idx, v_keep, x_sub, y_sub = idx[good], v_keep[good], x_sub[good], y_sub[good]
     # Keep stars whose stamp reaches into the image.

@@ -287,7 +287,49 @@ def _robust_scale(r_norm: np.ndarray) -> float:
     return float(np.median(r_norm) / np.sqrt(2.0 * np.log(2.0)))
 
 
-def _fit_once(model: _Model, v_cam0: np.ndarray, xy: np.ndarray, sig: np.ndarray, p0: np.ndarray, loss: str, f_scale: float):
+@dataclass(frozen=True)
+class _Whitener:
+    """Per-star pixel uncertainty: round (sigma, as the point-source detector gives it) or a full 2x2
+    covariance (a star trail: long along the trail). ``whiten`` divides residuals by it."""
+
+    sigma: np.ndarray | None = None  # (n,)
+    inv_chol: np.ndarray | None = None  # (n, 2, 2): L^-1 with cov = L L^T
+
+    @staticmethod
+    def of(sigma_or_cov, floor_px: float) -> "_Whitener":
+        a = np.asarray(sigma_or_cov, dtype=np.float64)
+        if a.ndim == 3:
+            # the floor as for round sigmas: no axis below floor_px
+            ev, vec = np.linalg.eigh(a.reshape(-1, 2, 2))
+            cov = (vec * np.maximum(ev, floor_px**2)[:, None, :]) @ np.swapaxes(vec, 1, 2)
+            try:
+                return _Whitener(inv_chol=np.linalg.inv(np.linalg.cholesky(cov)))
+            except np.linalg.LinAlgError as exc:
+                raise InputError("star position covariances must be symmetric positive definite") from exc
+        return _Whitener(sigma=np.maximum(a.reshape(-1), floor_px))
+
+    def whiten(self, r_px: np.ndarray) -> np.ndarray:
+        if self.sigma is not None:
+            return r_px / self.sigma[:, None]
+        w = self.inv_chol
+        return w[:, :, 0] * r_px[:, 0:1] + w[:, :, 1] * r_px[:, 1:2]
+
+    def weights(self) -> np.ndarray:
+        """Scalar weight per star (the Wahba start): 1 / mean variance."""
+        if self.sigma is not None:
+            return 1.0 / self.sigma**2
+        return 0.5 * np.sum(self.inv_chol**2, axis=(1, 2))
+
+    def __getitem__(self, rows) -> "_Whitener":
+        if self.sigma is not None:
+            return _Whitener(sigma=self.sigma[rows])
+        return _Whitener(inv_chol=self.inv_chol[rows])
+
+    def __len__(self) -> int:
+        return len(self.sigma) if self.sigma is not None else len(self.inv_chol)
+
+
+def _fit_once(model: _Model, v_cam0: np.ndarray, xy: np.ndarray, sig: "_Whitener", p0: np.ndarray, loss: str, f_scale: float):
     """Gauss-Newton (chord form) with iteratively reweighted residuals (soft-L1 or plain).
 
     The model is nearly linear in its small parameters, so the Jacobian at the
@@ -298,7 +340,7 @@ def _fit_once(model: _Model, v_cam0: np.ndarray, xy: np.ndarray, sig: np.ndarray
     steps = np.array([_STEP["rot"]] * 3 + [_STEP[n] for n in model.names])
 
     def fun(p):
-        return ((xy - model.project(p, v_cam0)) / sig[:, None]).ravel()
+        return sig.whiten(xy - model.project(p, v_cam0)).ravel()
 
     def jac(p):
         J = np.empty((2 * len(xy), len(p)))
@@ -336,17 +378,21 @@ def fit_matched_stars(
 ) -> PairFit:
     """Robust weighted fit of rotation (and camera terms) to fixed matched pairs.
 
+    sigma_px: each star's 1-sigma per axis (N,), or its (N, 2, 2) pixel covariance (trails).
+
     ``refine_solution`` adds the catalogue-guided re-match on top of this.
     """
     xy = np.asarray(xy_px, dtype=np.float64).reshape(-1, 2)
     d = np.asarray(dirs_ref, dtype=np.float64).reshape(-1, 3)
-    sig = np.maximum(np.asarray(sigma_px, dtype=np.float64).reshape(-1), options.sigma_floor_px)
+    sig = _Whitener.of(sigma_px, options.sigma_floor_px)
     n = len(xy)
+    if len(sig) != n:
+        raise InputError(f"{n} star positions but {len(sig)} uncertainties: pass one sigma (or 2x2 covariance) per star")
     if n < 3:
         raise RefitError(f"{n} matched stars: an attitude fit needs at least 3")
     # Wahba/Kabsch start from the current camera: robust enough because the
     # solvers' matches are nearly all right; outliers are clipped below.
-    R_start = kabsch_rotation(pixels_to_rays(camera, xy), d, 1.0 / sig**2)
+    R_start = kabsch_rotation(pixels_to_rays(camera, xy), d, sig.weights())
     if initial_ref_R_cam is not None:
         R_init = np.asarray(initial_ref_R_cam, dtype=np.float64)
         # Keep the solver's rotation if Kabsch disagrees grossly (a bad pair).
@@ -361,7 +407,7 @@ def fit_matched_stars(
     # First pass with a robust loss so a few wrong pairs cannot drag the start.
     p, f, J = _fit_once(model, v_cam0, xy, sig, p, "soft_l1", options.clip_sigma)
     for _ in range(options.max_clip_iterations):
-        r = np.hypot(*((xy - model.project(p, v_cam0)) / sig[:, None]).T)
+        r = np.hypot(*sig.whiten(xy - model.project(p, v_cam0)).T)
         s = _robust_scale(r[inlier]) if inlier.sum() >= 3 else 1.0
         new_inlier = r <= options.clip_sigma * max(s, 1e-12)
         if new_inlier.sum() < 3:
@@ -398,7 +444,7 @@ def fit_matched_stars(
         i = 3 + model.names.index("cx_px")
         if max(np.sqrt(cov[i, i]), np.sqrt(cov[i + 1, i + 1])) > options.max_principal_point_sigma_px:
             # Principal point not constrained by this frame: hold it instead.
-            return fit_matched_stars(xy, sig, d, camera, R, replace(options, fit_principal_point=False))
+            return fit_matched_stars(xy, sigma_px, d, camera, R, replace(options, fit_principal_point=False))
     return fit
 
 
@@ -521,7 +567,7 @@ def refine_solution(
     R = np.asarray(initial_ref_R_cam, dtype=np.float64)
     _validate(stars, camera, dirs, labels, R)
     xy = stars.xy_px
-    sig = np.asarray(stars.sigma_px, dtype=np.float64)
+    sig = np.asarray(stars.sigma_px if stars.cov_px2 is None else stars.cov_px2, dtype=np.float64)
     if not np.all(np.isfinite(xy)) or not np.all(np.isfinite(sig)):
         raise InputError("stars have non-finite x_px, y_px or sigma_px: drop those detections first")
     max_cand = max(50, int(options.candidate_factor * len(stars)))
