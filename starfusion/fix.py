@@ -455,8 +455,7 @@ def zenith_fix(
         stars = detect_stars(loaded.pixels, saturation_adu=loaded.saturation_adu)
         if motion is not None:
             stars = refit_short_trails(loaded.pixels, stars, camera, motion, saturation_adu=loaded.saturation_adu)
-    quality = assess_frame(stars, saturation_adu=loaded.saturation_adu, min_good_stars=options.min_stars_matched,
-                           min_snr=TRAIL_MIN_SNR if trails else 10.0)
+        quality = assess_frame(stars, saturation_adu=loaded.saturation_adu, min_good_stars=options.min_stars_matched)
     if not quality.usable:
         reason = quality.reason if trail_reason is None else f"{trail_reason}; as a still frame: {quality.reason}"
         return _refused(reason, t_utc_ns, t0, stars_detected=len(stars), stars=stars)

@@ -254,7 +254,7 @@ def fix_frame(log, frame, camera, body_R_cam: np.ndarray, *, vertical: str, sigm
         up_cam = _vertical_cam(log, frame, vertical, body_R_cam)
     except InputError as exc:  # this frame has no vertical (an IMU gap, a truncated log): refused, not the run
         return ZenithFix(status="refused", reason=f"no vertical for this frame: {exc}", t_utc_ns=int(frame.t_ns))
-    motion = camera_motion(log, frame, body_R_cam)
+    motion = camera_motion(log, frame, body_R_cam) if use_gyro or vertical == "accelerometer" else None
     if vertical == "accelerometer" and motion is not None:
         rate_deg_s = math.degrees(float(np.linalg.norm(motion.rate_cam_rad_s)))
         if rate_deg_s > ACCELEROMETER_MAX_RATE_DEG_S:

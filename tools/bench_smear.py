@@ -112,9 +112,14 @@ def inertial_rate(case: Case, frame) -> np.ndarray:
 
 
 def outcome(fix, case: Case) -> dict:
+    return outcome_at(fix, case.lat_deg, case.lon_deg)
+
+
+def outcome_at(fix, lat_deg: float, lon_deg: float) -> dict:
+    """A fix against the true site: error, NEES (2 DOF), stars matched, time; or its refusal."""
     if not fix.ok:
         return {"ok": False, "reason": fix.reason}
-    n, e = north_east_error_m(case.lat_deg, case.lon_deg, fix.latitude_deg, fix.longitude_deg)
+    n, e = north_east_error_m(lat_deg, lon_deg, fix.latitude_deg, fix.longitude_deg)
     d = np.array([float(n), float(e)])
     nees = float(d @ np.linalg.solve(fix.covariance_ne_m2, d))
     return {"ok": True, "err_m": float(np.hypot(*d)), "nees": nees, "matched": fix.stars_matched,
@@ -305,12 +310,7 @@ def flight_rows(log) -> list[dict]:
         for key, use_gyro in (("gyro", True), ("previous", False)):
             fix = fix_frame(log, frame, camera, body_R_cam, vertical="truth", sigma_up_arcsec=0.0, solver=solver,
                             options=options, use_gyro=use_gyro)
-            if not fix.ok:
-                row[key] = {"ok": False, "reason": fix.reason}
-                continue
-            n, e = north_east_error_m(lat, lon, fix.latitude_deg, fix.longitude_deg)
-            d = np.array([float(n), float(e)])
-            row[key] = {"ok": True, "err_m": float(np.hypot(*d)), "nees": float(d @ np.linalg.solve(fix.covariance_ne_m2, d))}
+            row[key] = outcome_at(fix, lat, lon)
         rows.append(row)
     return rows
 
