@@ -6,11 +6,19 @@ does), then enter one joint least-squares fit: focal length, radial
 distortion k1 (k2 optional), principal point, and a rotation per frame.
 Several frames at different attitudes separate focal length from distortion
 and pin the principal point, which one frame alone cannot.
+
+The rolling shutter's line time (``line_time_s``) is fitted from frames taken
+while the camera turns, each with its rate (``CalibrationFrame.motion``): a
+star on row y was seen ``line_time_s (y - centre)`` after the stamp, when the
+camera had turned on by the rate times that (``starfusion.shutter``). A turn
+about the camera's y axis shears the field, one about its boresight bends it;
+neither is an intrinsic, so one turning frame beside still ones pins it. Stars
+are weighted by their full covariance (a trail's is long along it).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -24,16 +32,20 @@ from starfusion.fix import Atmosphere, observed_directions, validate_up_cam
 from starfusion.solvers.base import PlateSolver
 from starfusion.solvers.refit import project_to_pixels
 
-_GLOBALS = ("focal_scale", "k1", "k2", "cx_px", "cy_px")
+# Added to every star's position variance: a floor for what the detector's own sigma leaves out (px).
+_POSITION_FLOOR_PX = 0.02
+_GLOBALS = ("focal_scale", "k1", "k2", "cx_px", "cy_px", "line_time_s")
 
 
 @dataclass(frozen=True)
 class CalibrationFrame:
-    """One frame for calibration: its detected stars, mid-exposure time and vertical."""
+    """One frame for calibration: its measured stars (on their rows, not moved to the stamp), the
+    stamp (mid-exposure of the centre row), vertical, and the camera's rotation (None: still)."""
 
     stars: object  # starfusion.stars.StarList
     t_utc_ns: int
     up_cam: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    motion: object = None  # starfusion.smear.CameraMotion
 
 
 @dataclass(frozen=True)
@@ -53,6 +65,7 @@ class Calibration:
 def _apply(camera: CameraModel, names, values) -> CameraModel:
     fx, fy, cx, cy = camera.fx_px, camera.fy_px, camera.cx_px, camera.cy_px
     dist = list(camera.dist_coeffs)
+    line_time = camera.line_time_s
     for name, v in zip(names, values):
         if name == "focal_scale":
             fx, fy = camera.fx_px * (1.0 + v), camera.fy_px * (1.0 + v)
@@ -64,7 +77,10 @@ def _apply(camera: CameraModel, names, values) -> CameraModel:
             cx = camera.cx_px + v
         elif name == "cy_px":
             cy = camera.cy_px + v
-    return CameraModel(camera.width_px, camera.height_px, fx, fy, cx, cy, tuple(dist))
+        elif name == "line_time_s":
+            line_time = camera.line_time_s + v
+    # a trial line time may go negative on the way (CameraModel refuses that): kept apart
+    return replace(camera, fx_px=fx, fy_px=fy, cx_px=cx, cy_px=cy, dist_coeffs=tuple(dist)), line_time
 
 
 def calibrate_camera(
@@ -79,16 +95,26 @@ def calibrate_camera(
     unknown = set(fit) - set(_GLOBALS)
     if unknown:
         raise InputError(f"cannot fit {sorted(unknown)}: choose from {', '.join(_GLOBALS)}")
+    if "line_time_s" in fit and not any(fr.motion is not None for fr in frames):
+        raise InputError("fitting line_time_s needs frames taken while the camera turns, each with its rate "
+                         "(manifest columns rate_x_deg_s,rate_y_deg_s,rate_z_deg_s)")
     blocks, refused = [], []
     for k, fr in enumerate(frames):
         up = validate_up_cam(fr.up_cam)
-        plate = solver.solve(fr.stars, camera, int(fr.t_utc_ns))
+        stars = fr.stars
+        if fr.motion is not None:
+            from starfusion.shutter import stars_at_stamp
+
+            stars = stars_at_stamp(stars, camera, fr.motion)  # the starting line time, for the match only
+        plate = solver.solve(stars, camera, int(fr.t_utc_ns))
         if not plate.ok or plate.stars_matched < 10:
             refused.append(f"frame {k}: {plate.reason or 'too few matched stars'}")
             continue
         dirs, R0, _ = observed_directions(plate, int(fr.t_utc_ns), up, atmosphere)
         idx = plate.matched_star_index
-        blocks.append((fr.stars.xy_px[idx], np.maximum(fr.stars.sigma_px[idx], 0.02), dirs, R0))
+        cov = fr.stars.position_cov_px2()[idx] + _POSITION_FLOOR_PX**2 * np.eye(2)[None]
+        whiten = np.linalg.inv(np.linalg.cholesky(cov))  # r_white = L^-1 r, L L^T = cov
+        blocks.append((fr.stars.xy_px[idx], whiten, dirs, R0, fr.motion))
     if len(blocks) < 2:
         raise InputError(
             f"calibration needs at least 2 solved frames, got {len(blocks)} ({'; '.join(refused) or 'none given'}): "
@@ -98,14 +124,20 @@ def calibrate_camera(
     ng = len(names)
     n_res = sum(2 * len(b[0]) for b in blocks)
 
-    def residuals(p):
-        cam = _apply(camera, names, p[:ng])
+    def differences_px(p):
+        from starfusion.shutter import xy_at_stamp_px
+
+        cam, line_time = _apply(camera, names, p[:ng])
         out = []
-        for i, (xy, sig, dirs, R0) in enumerate(blocks):
+        for i, (xy, _, dirs, R0, motion) in enumerate(blocks):
             R = R0 @ Rotation.from_rotvec(p[ng + 3 * i: ng + 3 * i + 3]).as_matrix()
             pred, _ = project_to_pixels(cam, R, dirs)
-            out.append(((xy - pred) / sig[:, None]).ravel())
-        return np.concatenate(out)
+            seen = xy if motion is None else xy_at_stamp_px(xy, cam, motion, line_time)
+            out.append(seen - pred)
+        return out
+
+    def residuals(p):
+        return np.concatenate([np.einsum("nij,nj->ni", b[1], d).ravel() for b, d in zip(blocks, differences_px(p))])
 
     sparsity = lil_matrix((n_res, ng + 3 * len(blocks)), dtype=int)
     row = 0
@@ -115,9 +147,12 @@ def calibrate_camera(
         sparsity[row: row + m, ng + 3 * i: ng + 3 * i + 3] = 1
         row += m
     p0 = np.zeros(ng + 3 * len(blocks))
-    r0 = residuals(p0)
     sol = least_squares(residuals, p0, jac_sparsity=sparsity, loss="soft_l1", f_scale=3.0, x_scale="jac")
-    cam = _apply(camera, names, sol.x[:ng])
+    cam, line_time = _apply(camera, names, sol.x[:ng])
+    if line_time < 0.0:
+        raise InputError(f"the frames fit a negative line time ({line_time * 1e6:.1f} us): the readout direction "
+                         "is the other way round, or the rates are not the camera's (pass them in the camera frame)")
+    cam = replace(cam, line_time_s=line_time)
     # covariance from the Jacobian, scaled by the reduced chi-square
     J = sol.jac.toarray() if hasattr(sol.jac, "toarray") else sol.jac
     dof = max(n_res - len(p0), 1)
@@ -125,12 +160,12 @@ def calibrate_camera(
     cov = np.linalg.pinv(J.T @ J) * chi2
     sigma = {n: float(np.sqrt(cov[j, j])) for j, n in enumerate(names)}
     pix_arcsec = RAD_TO_ARCSEC / camera.fx_px
-    sig_all = np.concatenate([np.repeat(b[1], 2) for b in blocks])
 
-    def rms_arcsec(r):
-        return float(np.sqrt(np.mean((r * sig_all) ** 2) * 2) * pix_arcsec)
+    def rms_arcsec(p):
+        d = np.concatenate(differences_px(p))
+        return float(np.sqrt(np.mean(np.sum(d**2, axis=1))) * pix_arcsec)
 
     return Calibration(
         camera=cam, fitted=names, sigma=sigma, frames_used=len(blocks), frames_refused=tuple(refused),
-        stars_used=n_res // 2, rms_before_arcsec=rms_arcsec(r0), rms_after_arcsec=rms_arcsec(residuals(sol.x)),
+        stars_used=n_res // 2, rms_before_arcsec=rms_arcsec(p0), rms_after_arcsec=rms_arcsec(sol.x),
     )

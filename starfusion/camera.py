@@ -7,6 +7,7 @@ which takes a path or a file object.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
@@ -15,6 +16,8 @@ import numpy as np
 
 from starfusion.errors import InputError
 
+# A row time above 1 ms (a 1000-row frame read over a second) is a unit mistake, not a camera.
+MAX_LINE_TIME_S = 1e-3
 
 @dataclass(frozen=True)
 class CameraModel:
@@ -28,6 +31,10 @@ class CameraModel:
     cy_px: float
     # OpenCV (k1, k2, p1, p2, k3); all zero means an ideal pinhole.
     dist_coeffs: tuple[float, ...] = field(default=(0.0, 0.0, 0.0, 0.0, 0.0))
+    # Rolling shutter: time between successive rows' exposures (0 = global shutter) and the
+    # direction rows are read in: +1 row 0 first (later rows are exposed later), -1 the last row first.
+    line_time_s: float = 0.0
+    readout_direction: int = 1
 
     def __post_init__(self) -> None:
         if int(self.width_px) <= 0 or int(self.height_px) <= 0:
@@ -42,6 +49,14 @@ class CameraModel:
         if len(d) not in (4, 5) or not all(np.isfinite(d)):
             raise InputError(f"distortion {self.dist_coeffs}: pass 4 or 5 finite OpenCV coefficients (k1, k2, p1, p2[, k3])")
         object.__setattr__(self, "dist_coeffs", d + (0.0,) * (5 - len(d)) if len(d) == 4 else d)
+        lt = float(self.line_time_s)
+        if not (math.isfinite(lt) and 0.0 <= lt <= MAX_LINE_TIME_S):
+            raise InputError(f"line_time_s={self.line_time_s}: pass the rolling shutter's row time in seconds "
+                             f"(0 for a global shutter, at most {MAX_LINE_TIME_S * 1e3:g} ms)")
+        if self.readout_direction not in (1, -1):
+            raise InputError(f"readout_direction={self.readout_direction!r}: pass 1 (row 0 read first) or -1 (last row first)")
+        object.__setattr__(self, "line_time_s", lt)
+        object.__setattr__(self, "readout_direction", int(self.readout_direction))
 
     @classmethod
     def from_focal(
@@ -52,6 +67,8 @@ class CameraModel:
         cx_px: float | None = None,
         cy_px: float | None = None,
         dist_coeffs: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0),
+        line_time_s: float = 0.0,
+        readout_direction: int = 1,
     ) -> "CameraModel":
         """Square pixels; principal point defaults to the image centre ((W-1)/2, (H-1)/2)."""
         return cls(
@@ -62,11 +79,14 @@ class CameraModel:
             cx_px=(width_px - 1) / 2.0 if cx_px is None else float(cx_px),
             cy_px=(height_px - 1) / 2.0 if cy_px is None else float(cy_px),
             dist_coeffs=tuple(dist_coeffs),
+            line_time_s=float(line_time_s),
+            readout_direction=int(readout_direction),
         )
 
     @classmethod
     def from_file(cls, source: str | Path | IO[str]) -> "CameraModel":
-        """Read a JSON camera file: width_px, height_px, fx_px, fy_px, cx_px, cy_px, dist_coeffs."""
+        """Read a JSON camera file: width_px, height_px, fx_px, fy_px, cx_px, cy_px, dist_coeffs[,
+        line_time_s, readout_direction] (absent: a global shutter)."""
         try:
             if hasattr(source, "read"):
                 data = json.load(source)  # type: ignore[arg-type]
@@ -78,7 +98,8 @@ class CameraModel:
         missing = keys - set(data)
         if missing:
             raise InputError(f"camera file {source}: missing {sorted(missing)}; see docs/conventions.md")
-        return cls(**{k: data[k] for k in keys}, dist_coeffs=tuple(data.get("dist_coeffs", (0.0,) * 5)))
+        return cls(**{k: data[k] for k in keys}, dist_coeffs=tuple(data.get("dist_coeffs", (0.0,) * 5)),
+                   line_time_s=data.get("line_time_s", 0.0), readout_direction=data.get("readout_direction", 1))
 
     def to_dict(self) -> dict:
         return {
@@ -89,11 +110,24 @@ class CameraModel:
             "cx_px": self.cx_px,
             "cy_px": self.cy_px,
             "dist_coeffs": list(self.dist_coeffs),
+            "line_time_s": self.line_time_s,
+            "readout_direction": self.readout_direction,
         }
 
     @property
     def K(self) -> np.ndarray:
         return np.array([[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]])
+
+    @property
+    def readout_time_s(self) -> float:
+        """First row to last: how much later the last-read row is exposed than the first."""
+        return self.line_time_s * (self.height_px - 1)
+
+    def row_time_offset_s(self, y_px) -> np.ndarray:
+        """When row ``y_px`` is exposed relative to the frame's stamp (the centre row's mid-exposure,
+        docs/conventions.md); zeros for a global shutter."""
+        y = np.asarray(y_px, dtype=np.float64)
+        return self.readout_direction * self.line_time_s * (y - 0.5 * (self.height_px - 1))
 
     @property
     def has_distortion(self) -> bool:

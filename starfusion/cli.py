@@ -380,13 +380,16 @@ def _add_calibrate(sub) -> None:
         "calibrate",
         help="refine focal length, distortion and principal point from several solved frames",
         description="Joint fit of one camera model to several frames (a CSV manifest with columns "
-        "image,utc and optionally up_x,up_y,up_z). Frames at different attitudes separate focal length "
-        "from distortion.",
+        "image,utc and optionally up_x,up_y,up_z, and for frames taken while the camera turns "
+        "rate_x_deg_s,rate_y_deg_s,rate_z_deg_s,exposure_s). Frames at different attitudes separate focal length "
+        "from distortion; turning frames give the rolling shutter's line time (--fit ...,line_time).",
     )
-    p.add_argument("--manifest", required=True, help="CSV with columns image,utc[,up_x,up_y,up_z]")
+    p.add_argument("--manifest", required=True,
+                   help="CSV with columns image,utc[,up_x,up_y,up_z][,rate_x_deg_s,rate_y_deg_s,rate_z_deg_s,exposure_s]")
     p.add_argument("--focal-px", type=float, default=None, help="starting focal length in pixels")
     p.add_argument("--camera", default=None, help="starting camera JSON file (instead of --focal-px)")
-    p.add_argument("--fit", default="focal,k1,pp", help="terms to fit: focal,k1,k2,pp (default focal,k1,pp)")
+    p.add_argument("--fit", default="focal,k1,pp",
+                   help="terms to fit: focal,k1,k2,pp,line_time (default focal,k1,pp; line_time needs turning frames)")
     _add_output_option(p, "camera JSON file to write")
     _add_solver_option(p)
     p.set_defaults(func=_cmd_calibrate)
@@ -394,16 +397,16 @@ def _add_calibrate(sub) -> None:
 
 def _cmd_calibrate(args) -> int:
     from starfusion.calibrate import CalibrationFrame, calibrate_camera
-    from starfusion.detect import detect_stars
     from starfusion.errors import InputError
-    from starfusion.fix import default_solver
+    from starfusion.fix import FixOptions, default_solver, measure_stars
     from starfusion.timeutil import parse_utc_ns
 
-    terms = {"focal": ("focal_scale",), "k1": ("k1",), "k2": ("k2",), "pp": ("cx_px", "cy_px")}
+    terms = {"focal": ("focal_scale",), "k1": ("k1",), "k2": ("k2",), "pp": ("cx_px", "cy_px"),
+             "line_time": ("line_time_s",)}
     fit = []
     for t in args.fit.split(","):
         if t.strip() not in terms:
-            raise InputError(f"--fit term {t!r} is unknown: pass a comma list of focal,k1,k2,pp")
+            raise InputError(f"--fit term {t!r} is unknown: pass a comma list of focal,k1,k2,pp,line_time")
         fit.extend(terms[t.strip()])
     folder, rows = _read_manifest(args.manifest, ("image", "utc"))
     output = _Durable(args.output, [args.manifest, args.camera, *(_row_image_path(folder, r)[1] for r in rows)])
@@ -415,15 +418,24 @@ def _cmd_calibrate(args) -> int:
             raise InputError(f"manifest line {i}: {image} is {cam.width_px}x{cam.height_px}, the others are not")
         camera = cam
         up = tuple(_row_float(row, k) if _row_float(row, k) is not None else d for k, d in (("up_x", 0.0), ("up_y", 0.0), ("up_z", 1.0)))
-        stars = detect_stars(loaded.pixels, saturation_adu=loaded.saturation_adu)
-        frames.append(CalibrationFrame(stars, parse_utc_ns(row["utc"].strip()), up))
+        rate = [_row_float(row, k) for k in ("rate_x_deg_s", "rate_y_deg_s", "rate_z_deg_s")]
+        try:
+            motion = _motion(None if all(v is None for v in rate) else ",".join(str(v) for v in rate),
+                             _row_float(row, "exposure_s"))
+        except InputError as exc:
+            raise InputError(f"manifest line {i}: {exc}") from None
+        # the fix's own measurement (trails with a rate), left where the rows saw the stars
+        measured = measure_stars(loaded, camera, motion, FixOptions(), at_stamp=False)
+        frames.append(CalibrationFrame(measured.stars, parse_utc_ns(row["utc"].strip()), up, measured.motion))
     cal = calibrate_camera(frames, camera, default_solver(args.solver), fit=tuple(fit))
     with output as out:
         out.partial.write_text(json.dumps(cal.camera.to_dict(), indent=2) + "\n")
     c = cal.camera
     print(f"{cal.frames_used} frames, {cal.stars_used} stars; residual {cal.rms_before_arcsec:.2f}\" -> {cal.rms_after_arcsec:.2f}\" RMS")
-    print(f"fx = fy = {c.fx_px:.3f} px, cx = {c.cx_px:.2f}, cy = {c.cy_px:.2f}, k1 = {c.dist_coeffs[0]:+.5f}, k2 = {c.dist_coeffs[1]:+.5f}")
-    print("1-sigma: " + ", ".join(f"{k} {v:.3g}" for k, v in cal.sigma.items()))
+    print(f"fx = fy = {c.fx_px:.3f} px, cx = {c.cx_px:.2f}, cy = {c.cy_px:.2f}, k1 = {c.dist_coeffs[0]:+.5f}, k2 = {c.dist_coeffs[1]:+.5f}, "
+          f"line time {c.line_time_s * 1e6:.3f} us (readout {c.readout_time_s * 1e3:.2f} ms)")
+    print("1-sigma: " + ", ".join(f"line_time {v * 1e6:.3g} us" if k == "line_time_s" else f"{k} {v:.3g}"
+                                  for k, v in cal.sigma.items()))
     for r in cal.frames_refused:
         print(f"refused {r}")
     print(f"wrote {args.output}")
@@ -484,6 +496,8 @@ def _add_simulate(sub) -> None:
     p.add_argument("--frame-rate-hz", type=float, default=1.0, help="0 = no frames")
     p.add_argument("--exposure-s", type=float, default=0.5)
     p.add_argument("--binning", type=int, choices=BINNINGS, default=1, help="2 = 2x2 binned frames (1548x1040)")
+    p.add_argument("--readout-ms", type=float, default=16.0,
+                   help="rolling shutter: rows read over this time, first to last (ASI178MM ~16 ms); 0 = global shutter")
     p.add_argument("--frame-format", choices=FRAME_FORMATS, default="raw", help="sensor_msgs/Image or CompressedImage png")
     p.add_argument("--cloud-gap", action="append", default=[], metavar="START_S:DURATION_S",
                    help="overcast window (repeatable)")
@@ -521,7 +535,7 @@ def _cmd_simulate(args) -> int:
         profile=args.profile, duration_s=args.duration_s, start_utc_ns=parse_utc_ns(args.start),
         start_latitude_deg=args.lat_deg, start_longitude_deg=args.lon_deg, start_heading_deg=args.heading_deg,
         imu_grade=args.imu_grade, imu_rate_hz=args.imu_rate_hz, frame_rate_hz=args.frame_rate_hz,
-        exposure_s=args.exposure_s, binning=args.binning, frame_format=args.frame_format, cloud_gaps=tuple(gaps),
+        exposure_s=args.exposure_s, binning=args.binning, readout_time_s=args.readout_ms / 1e3, frame_format=args.frame_format, cloud_gaps=tuple(gaps),
         clock_offset_s=args.clock_offset_s, frame_jitter_s=args.frame_jitter_s, deflection_xi_arcsec=xi,
         deflection_eta_arcsec=eta, seed=args.seed, workers=args.workers, turbulence_m_s2=args.turbulence_m_s2,
         baro_rate_hz=args.baro_rate_hz, baro_noise_pa=args.baro_noise_pa,

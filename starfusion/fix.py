@@ -392,6 +392,65 @@ def _ecef_attitude(cirs_R_cam: np.ndarray, up_cam: np.ndarray, lat_deg: float, l
     return so3_exp(axis / s * angle) @ R
 
 
+@dataclass(frozen=True)
+class MeasuredStars:
+    """A frame's stars as the fix measures them: at mid-exposure, at the stamp's attitude.
+
+    trails: measured as trails (``smear.detect_trails``), else as point sources. motion: the motion
+    used (None when there was none, or when the trails were not where it put them and the frame was
+    tried as still). reason: why the stars cannot give a fix ("" when they can).
+    """
+
+    stars: StarList
+    trails: bool
+    motion: "CameraMotion | None"
+    reason: str
+
+
+def measure_stars(loaded: "LoadedImage", camera: CameraModel, motion: "CameraMotion | None",
+                  options: FixOptions = FixOptions(), *, at_stamp: bool = True) -> MeasuredStars:
+    """Detect and measure a frame's stars (``zenith_fix``'s first step; ``calibrate`` shares it, with
+    at_stamp False: the stars where their rows saw them, for it to fit the line time)."""
+    from starfusion.detect import assess_frame, detect_stars
+    from starfusion.shutter import stars_at_stamp
+    from starfusion.smear import (MIN_TRAIL_PX, SHORT_FALLBACK_PX, TRAIL_MIN_SNR, MotionMismatch, detect_trails,
+                                   refit_short_trails)
+
+    length_px = motion.trail_length_px(camera) if motion is not None else 0.0
+    trails = length_px >= MIN_TRAIL_PX
+    trail_reason = None
+    if trails:
+        mismatch = False
+        try:
+            stars = detect_trails(loaded.pixels, camera, motion, saturation_adu=loaded.saturation_adu)
+        except MotionMismatch as exc:
+            trail_reason, mismatch = str(exc), True
+        else:
+            quality = assess_frame(stars, saturation_adu=loaded.saturation_adu, min_good_stars=options.min_stars_matched,
+                                   min_snr=TRAIL_MIN_SNR)
+            trail_reason = None if quality.usable else quality.reason
+        if trail_reason is not None:
+            trails = False
+            # no trails where the rate puts them: the rate may be a gyro's bias (consumer MEMS: 0.5 deg/s)
+            # on a still camera, so the frame is tried as still (a smeared one is then refused as before);
+            # too few short ones found: point sources measured with the motion (without it a rate's change
+            # and the rolling shutter put a 0.2 deg/s frame 380 m off, measured)
+            if mismatch or length_px > SHORT_FALLBACK_PX:
+                motion = None
+    if not trails:
+        stars = detect_stars(loaded.pixels, saturation_adu=loaded.saturation_adu)
+        if motion is not None:
+            stars = refit_short_trails(loaded.pixels, stars, camera, motion, saturation_adu=loaded.saturation_adu)
+        quality = assess_frame(stars, saturation_adu=loaded.saturation_adu, min_good_stars=options.min_stars_matched)
+    if not quality.usable:
+        reason = quality.reason if trail_reason is None else f"{trail_reason}; as a still frame: {quality.reason}"
+        return MeasuredStars(stars, trails, motion, reason)
+    if motion is not None and at_stamp:
+        # each row saw the sky at its own time: every star to where it was at the stamp
+        stars = stars_at_stamp(stars, camera, motion)
+    return MeasuredStars(stars, trails, motion, "")
+
+
 def zenith_fix(
     image: "np.ndarray | LoadedImage | str | Path | IO[bytes] | bytes",
     t_utc_ns: int,
@@ -412,12 +471,11 @@ def zenith_fix(
     solver: a ``PlateSolver`` (default ``default_solver()``, tetra3rs).
     motion: the camera's rotation during the exposure (``starfusion.smear.CameraMotion``,
     e.g. from the gyro): trails of ``smear.MIN_TRAIL_PX`` or more are found and
-    measured at mid-exposure by ``smear.detect_trails``; None: a still camera.
+    measured at mid-exposure by ``smear.detect_trails``; None: a still camera. With a motion, a
+    rolling-shutter camera's stars are moved to the stamp's attitude (``starfusion.shutter``).
     """
-    from starfusion.detect import assess_frame, detect_stars
     from starfusion.imageio import LoadedImage, as_image, read_image
-    from starfusion.smear import (MIN_TRAIL_PX, TRAIL_MIN_SNR, CameraMotion, MotionMismatch, detect_trails,
-                                   refit_short_trails)
+    from starfusion.smear import CameraMotion
 
     if motion is not None and not isinstance(motion, CameraMotion):
         raise InputError(f"motion is {type(motion).__name__}: pass a starfusion.smear.CameraMotion or None")
@@ -436,34 +494,15 @@ def zenith_fix(
             f"image is {loaded.width_px}x{loaded.height_px} px but the camera model is "
             f"{camera.width_px}x{camera.height_px}: pass the intrinsics of this image"
         )
-    trails = motion is not None and motion.trail_length_px(camera) >= MIN_TRAIL_PX
-    trail_reason = None
-    if trails:
-        try:
-            stars = detect_trails(loaded.pixels, camera, motion, saturation_adu=loaded.saturation_adu)
-        except MotionMismatch as exc:
-            trail_reason = str(exc)
-        else:
-            quality = assess_frame(stars, saturation_adu=loaded.saturation_adu, min_good_stars=options.min_stars_matched,
-                                   min_snr=TRAIL_MIN_SNR)
-            trail_reason = None if quality.usable else quality.reason
-        if trail_reason is not None:
-            # no trails where the rate puts them: the rate may be a gyro's bias (consumer MEMS: 0.5 deg/s)
-            # on a still camera, so the frame is tried as still (a smeared one is then refused as before)
-            trails, motion = False, None
-    if not trails:
-        stars = detect_stars(loaded.pixels, saturation_adu=loaded.saturation_adu)
-        if motion is not None:
-            stars = refit_short_trails(loaded.pixels, stars, camera, motion, saturation_adu=loaded.saturation_adu)
-        quality = assess_frame(stars, saturation_adu=loaded.saturation_adu, min_good_stars=options.min_stars_matched)
-    if not quality.usable:
-        reason = quality.reason if trail_reason is None else f"{trail_reason}; as a still frame: {quality.reason}"
-        return _refused(reason, t_utc_ns, t0, stars_detected=len(stars), stars=stars)
+    measured = measure_stars(loaded, camera, motion, options)
+    stars, motion = measured.stars, measured.motion
+    if measured.reason:
+        return _refused(measured.reason, t_utc_ns, t0, stars_detected=len(stars), stars=stars)
     solver = default_solver() if solver is None else solver
     plate = solver.solve(stars, camera, t_utc_ns)
     fix = fix_from_plate(
         plate, stars, t_utc_ns, camera, up_cam=up, sigma_up_arcsec=sigma_up_arcsec, height_m=height_m, options=options, t0=t0,
-        motion=motion, trails=trails,
+        motion=motion, trails=measured.trails,
     )
     return replace(fix, stars=stars)
 

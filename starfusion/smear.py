@@ -11,7 +11,8 @@ at mid-exposure with a covariance that follows the trail:
    since mid-exposure (rate and angular acceleration); projected through the
    camera, ``trail_nodes_px`` gives its pixel path at equal time steps.
    A constant rotation traces the same curve either way round, so the path
-   (and the mid-exposure position) does not depend on the rate's sign.
+   (and the mid-exposure position) does not depend on the rate's sign (a
+   rolling shutter's move to the stamp does: ``starfusion.shutter``).
 2. Detection: the background-subtracted frame, binned 2x or 4x for long
    trails (a trail of 100 px keeps its SNR at a quarter of the pixels), is
    correlated with the trail of each tile's centre blurred by the PSF (tiles
@@ -52,6 +53,10 @@ from starfusion.strapdown import so3_exp
 # path (``refit_short_trails``); longer ones are found and measured as trails (``detect_trails``).
 # The point-source detector finds a star of 6 px at ~80 % of its still SNR.
 MIN_TRAIL_PX = 6.0
+# Trails up to this long that the trail detector finds too few of (faint, at its lower end) are
+# measured from point-source detections instead, with the motion (their light's mean is off
+# mid-exposure by the rate's change; a rolling shutter needs the rate too).
+SHORT_FALLBACK_PX = 2.0 * MIN_TRAIL_PX
 # Fits whose reduced chi-square exceeds this are not a lone trail of the predicted shape.
 MAX_TRAIL_CHI2 = 3.0
 # Detection threshold in sigmas of the matched-filtered image; a measured trail's flux SNR at least
@@ -173,6 +178,12 @@ class CameraMotion:
         if self.path_cam_rad is not None:
             taus = np.linspace(-0.5, 0.5, len(self.path_cam_rad)) * self.exposure_s
             phi = np.column_stack([np.interp(t, taus, self.path_cam_rad[:, k]) for k in range(3)])
+            # beyond the exposure (a rolling shutter's rows, milliseconds): on at the rate there
+            h = 0.5 * self.exposure_s
+            over = np.clip(np.abs(t) - h, 0.0, None) * np.sign(t)
+            if np.any(over):
+                end_rate = self.rate_cam_rad_s[None] + self.accel_cam_rad_s2[None] * (np.sign(t) * h)[:, None]
+                phi = phi + end_rate * over[:, None]
             return so3_exp(phi)
         # Rotation vector omega t + alpha t^2 / 2 and the commutator term of a rate that turns (Magnus expansion).
         w, a = self.rate_cam_rad_s, self.accel_cam_rad_s2
@@ -217,6 +228,15 @@ def trail_nodes_px(camera: CameraModel, xy_px: np.ndarray, motion: CameraMotion,
     R = motion.rotations(taus)  # camera at t relative to mid: v_cam(t) = R(t)^T v_cam(0)
     v = np.einsum("nj,kji->nki", rays, R)  # rows: v_cam(0)^T R(t)  (= (R(t)^T v)^T)
     out = _project(camera, v)
+    if camera.line_time_s > 0.0 and len(xy):
+        # a rolling shutter exposes the trail's rows at their own times: the node of phase tau is seen
+        # line_time x (its row - the mid's row) later than tau (a 12 deg/s trail along the rows is 1 %
+        # longer); two fixed-point steps (a star crosses a row in far more than a line time)
+        for _ in range(2):
+            t = taus[None, :] + camera.readout_direction * camera.line_time_s * (out[..., 1] - xy[:, None, 1])
+            t = np.where(np.isfinite(t), t, taus[None, :])
+            Rt = motion.rotations(t.ravel()).reshape(len(xy), n_nodes, 3, 3)
+            out = _project(camera, np.einsum("nj,nkji->nki", rays, Rt))
     out[:, n_nodes // 2] = xy
     return out
 
@@ -244,8 +264,9 @@ def refit_short_trails(
     saturation_adu: float | None = None,
     background=None,
 ) -> StarList:
-    """Point-source detections of a frame whose trails are short (under ``MIN_TRAIL_PX``) measured
-    again at mid-exposure, with covariance.
+    """Point-source detections of a frame whose trails are short (under ``MIN_TRAIL_PX``, or up to
+    ``SHORT_FALLBACK_PX`` where the trail detector found too few) measured again at mid-exposure,
+    with covariance.
 
     A windowed centroid finds the core of the light, which is not the mid-exposure position once the
     path bends (a rate that changes during the exposure: a gust, a roll into a turn, alpha T^2 / 8 of
@@ -263,8 +284,11 @@ def refit_short_trails(
         return stars
     img = np.asarray(pixels, dtype=np.float32)
     bg = estimate_background(img) if background is None else background
-    nodes = trail_nodes_px(camera, stars.xy_px, motion.smooth(), slices=True)
-    rel = nodes - nodes[:, _N_NODES // 2 : _N_NODES // 2 + 1]
+    # nodes under ~half a pixel apart (a binned PSF is 0.6 px: sparser nodes ripple the model)
+    length = motion.trail_length_px(camera)
+    n_nodes = max(_N_NODES, 2 * min(int(math.ceil(length)), 40) + 1)
+    nodes = trail_nodes_px(camera, stars.xy_px, motion.smooth(), n_nodes, slices=True)
+    rel = nodes - nodes[:, n_nodes // 2 : n_nodes // 2 + 1]
     ok_path = np.all(np.isfinite(rel), axis=(1, 2))
     rel = np.where(ok_path[:, None, None], rel, 0.0)
     bg_var = max(bg.median_sigma_adu, 1e-6) ** 2

@@ -117,12 +117,24 @@ def test_smeared_frame_fixed_with_the_rate_and_refused_without(smeared):
     d = np.array([float(n), float(e)])
     assert d @ np.linalg.solve(fix.covariance_ne_m2, d) < CHI2_2DOF_999
     assert np.hypot(*d) < 500.0
-    # a constant rotation traces the same trails either way round: the sign does not matter
+    # a constant rotation traces the same trails either way round, so the trails do not tell the sign;
+    # the rolling shutter does (its rows move the other way): refused, never confidently wrong
     flipped = zenith_fix(frame.image, T_NS, CAMERA, up_cam=up, motion=CameraMotion(-motion.rate_cam_rad_s, 0.5),
                          options=EXACT_STAMP)
-    assert flipped.ok
-    n2, e2 = north_east_error_m(fix.latitude_deg, fix.longitude_deg, flipped.latitude_deg, flipped.longitude_deg)
-    assert math.hypot(float(n2), float(e2)) < 0.5 * math.sqrt(np.trace(fix.covariance_ne_m2))
+    if flipped.ok:
+        n2, e2 = north_east_error_m(35.0, -106.0, flipped.latitude_deg, flipped.longitude_deg)
+        d2 = np.array([float(n2), float(e2)])
+        assert d2 @ np.linalg.solve(flipped.covariance_ne_m2, d2) < CHI2_2DOF_999
+    # with a global shutter the sign does not matter
+    from dataclasses import replace
+
+    glob = replace(CAMERA, line_time_s=0.0)
+    frame_g = render_frame(frame.scene, glob, SENSOR, np.random.default_rng(1))
+    a = zenith_fix(frame_g.image, T_NS, glob, up_cam=up, motion=motion, options=EXACT_STAMP)
+    b = zenith_fix(frame_g.image, T_NS, glob, up_cam=up, motion=CameraMotion(-motion.rate_cam_rad_s, 0.5), options=EXACT_STAMP)
+    assert a.ok and b.ok, (a.reason, b.reason)
+    n2, e2 = north_east_error_m(a.latitude_deg, a.longitude_deg, b.latitude_deg, b.longitude_deg)
+    assert math.hypot(float(n2), float(e2)) < 0.5 * math.sqrt(np.trace(a.covariance_ne_m2))
 
 
 @pytest.mark.parametrize("factor", [2.0, 0.5])

@@ -38,7 +38,8 @@ from starfusion import earth  # noqa: E402
 from starfusion.flightlog import read_flight_log  # noqa: E402
 from starfusion.fusion import Ablations, FrameObservation, FusionConfig, run_fusion  # noqa: E402
 from starfusion.fusion.flightlog_fusion import baro_heights  # noqa: E402
-from starfusion.fusion.plate_model import PlateModel, modelled_observations  # noqa: E402
+from starfusion.fusion.plate_model import (TURNS_POINT_SOURCES_BINNED, TURNS_TRAILS_BINNED, PlateModel,  # noqa: E402
+                                           modelled_observations)
 from starfusion.sim.imu import NOMINAL_BODY_R_CAM  # noqa: E402
 from starfusion.sim.simulate import SimulationConfig, simulate_flight  # noqa: E402
 
@@ -60,7 +61,7 @@ def frame_schedule(log, rng, gaps=()) -> tuple[np.ndarray, np.ndarray]:
     return t_true, stamps
 
 
-def observations(log, rng, gaps=()):
+def observations(log, rng, gaps=(), model: PlateModel = PlateModel()):
     t_true, stamps = frame_schedule(log, rng)
     t0 = int(log.imu.t_ns[0])
 
@@ -68,7 +69,7 @@ def observations(log, rng, gaps=()):
         s = (t - t0) / NS
         return any(a <= s < a + d for a, d in gaps)
 
-    obs = modelled_observations(log, t_true, rng, PlateModel(), clouded)
+    obs = modelled_observations(log, t_true, rng, model, clouded)
     obs = [None if o is None else FrameObservation(int(s), o.ecef_R_cam, o.attitude_cov_cam_rad2, o.exposure_s,
                                                    o.stars_matched) for o, s in zip(obs, stamps)]
     return stamps, obs
@@ -161,6 +162,14 @@ def scenario_30min(tmp, grade, seed, minutes, args):
     res = fuse(log, stamps, obs, FusionConfig(imu_grade=grade))
     wall = time.perf_counter() - t
     rows = report_fusion("stars+IMU+baro (tight)", log, res)
+    # the same flight with the plate model measured on rendered frames in turns (2x2 binned, trails solved
+    # with the gyro, and before that: point sources only; tools/bench_shutter.py --flight): the headline's
+    # model above treats every frame up to 3 deg/s as a still one
+    for model in (TURNS_TRAILS_BINNED, TURNS_POINT_SOURCES_BINNED):
+        st, ob = observations(log, np.random.default_rng(seed), model=model)
+        r = fuse(log, st, ob, FusionConfig(imu_grade=grade))
+        report_fusion(f"plate model: {model.name}", log, r)
+        print(f"  {'':34s} frames solved (model) {sum(o is not None for o in ob)} of {len(ob)}")
     vehicle_accel_report(res)
     est_rt = minutes * 60.0 / max(res.timing_s["estimate_s"], 1e-9)
     print(f"  online estimator {res.timing_s['estimate_s']:.1f} s for {minutes * 60:.0f} s of flight = "
@@ -248,6 +257,10 @@ def scenario_turbulence(tmp, seed, args, turbulence_m_s2=0.01):
     stamps, obs = observations(log, rng)
     res = fuse(log, stamps, obs, FusionConfig(imu_grade="tactical"))
     report_fusion("stars+IMU+baro (tight)", log, res)
+    for model in (TURNS_TRAILS_BINNED, TURNS_POINT_SOURCES_BINNED):  # as in scenario_30min
+        st, ob = observations(log, np.random.default_rng(seed), model=model)
+        report_fusion(f"plate model: {model.name}", log, fuse(log, st, ob, FusionConfig(imu_grade="tactical")))
+        print(f"  {'':34s} frames solved (model) {sum(o is not None for o in ob)} of {len(ob)}")
     vehicle_accel_report(res)
     r = fuse(log, stamps, obs, FusionConfig(imu_grade="tactical", estimate_vehicle_accel=False))
     report_fusion("vehicle accel fixed (not estimated)", log, r)

@@ -194,28 +194,40 @@ def summarise(rows: list[dict], key: str) -> str:
     return text
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--frames", type=int, default=20, help="binned frames per rate bin (default 20)")
-    ap.add_argument("--frames-full", type=int, default=8, help="full-resolution frames per rate bin (default 8)")
-    ap.add_argument("--seed", type=int, default=22)
+def rate_cases(rng: np.random.Generator, group: str, bins, n_binned: int, n_full: int) -> list[Case]:
+    """Frames turning at a rate drawn uniformly in each bin: n_binned 2x2 binned, n_full full resolution."""
+    cases = []
+    for binning, n in ((2, n_binned), (1, n_full)):
+        for lo, hi in bins:
+            cases += [draw(rng, group, binning, rng.uniform(lo, hi)) for _ in range(n)]
+    return cases
+
+
+def add_options(ap: argparse.ArgumentParser, frames: int, frames_full: int, seed: int, quick_help: str) -> None:
+    """The options this script shares with tools/bench_shutter.py: frames per bin, seed, workers, the flight."""
+    ap.add_argument("--frames", type=int, default=frames, help=f"binned frames per rate bin (default {frames})")
+    ap.add_argument("--frames-full", type=int, default=frames_full,
+                    help=f"full-resolution frames per rate bin (default {frames_full})")
+    ap.add_argument("--seed", type=int, default=seed)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--quick", action="store_true", help="3 frames per bin")
+    ap.add_argument("--quick", action="store_true", help=quick_help)
     ap.add_argument("--flight", action="store_true", help="also a simulated flight in gusts, fixed frame by frame")
     ap.add_argument("--flight-only", action="store_true", help="only the simulated flight")
     ap.add_argument("--flight-duration-s", type=float, default=200.0)
     ap.add_argument("--flight-seed", type=int, default=9107)
     ap.add_argument("--flight-log", help="a simulated flight log (starfusion simulate) instead of simulating one")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_options(ap, 20, 8, 22, "3 frames per bin")
     args = ap.parse_args()
     if args.flight_only:
         flight_section(args)
         return
     n_bin, n_full = (3, 3) if args.quick else (args.frames, args.frames_full)
     rng = np.random.default_rng(args.seed)
-    cases = []
-    for binning, n in ((2, n_bin), (1, n_full)):
-        for lo, hi in RATE_BINS_DEG_S:
-            cases += [draw(rng, "rate", binning, rng.uniform(lo, hi)) for _ in range(n)]
+    cases = rate_cases(rng, "rate", RATE_BINS_DEG_S, n_bin, n_full)
     cases += [draw(rng, "time", 1, 5.0) for _ in range(max(3, n_full))]
     for exposure in EXPOSURES_S:
         for rate in EXPOSURE_RATES_DEG_S:
@@ -261,6 +273,15 @@ FLIGHT_RATE_BINS_DEG_S = ((0.0, 0.5), (0.5, 1.0), (1.0, 2.0), (2.0, 3.0), (3.0, 
 
 def flight_section(args) -> None:
     """A gusty fixed-wing flight simulated and fixed frame by frame (truth vertical), with and without the gyro."""
+    rows, what, _ = simulated_flight_rows(args, flight_rows)
+    print(f"== simulated flight: {what}; true vertical (fix-log --vertical truth)")
+    print_flight_table(rows, (("gyro", "gyro path (frame path)"), ("previous", "point sources only")),
+                       "  (target mean NEES 1-3, ~86 % within 2 sigma)")
+
+
+def simulated_flight_rows(args, rows_of, **config) -> tuple[list[dict], str, float]:
+    """``rows_of(log)`` on ``--flight-log`` or on the fixed-wing flight in gusts simulated from the options
+    (config: more SimulationConfig fields); also what the flight was and its rolling shutter's line time."""
     import tempfile
     from pathlib import Path
 
@@ -268,49 +289,66 @@ def flight_section(args) -> None:
     from starfusion.sim.simulate import SimulationConfig, simulate_flight
 
     warnings.simplefilter("ignore", EarthOrientationWarning)
-    cfg = SimulationConfig(profile="fixed_wing", duration_s=args.flight_duration_s, imu_grade="tactical", binning=2,
-                           seed=args.flight_seed, start_latitude_deg=47.3, start_longitude_deg=8.5,
-                           start_utc_ns=parse_utc_ns("2026-01-20T22:00:00Z"), turbulence_m_s2=0.01,
-                           workers=args.workers)
     t0 = time.perf_counter()
     if args.flight_log:
-        rows = flight_rows(read_flight_log(args.flight_log))
-        what = args.flight_log
+        log = read_flight_log(args.flight_log)
+        rows, what = rows_of(log), args.flight_log
     else:
+        cfg = SimulationConfig(profile="fixed_wing", duration_s=args.flight_duration_s, imu_grade="tactical", binning=2,
+                               seed=args.flight_seed, start_latitude_deg=47.3, start_longitude_deg=8.5,
+                               start_utc_ns=parse_utc_ns("2026-01-20T22:00:00Z"), turbulence_m_s2=0.01,
+                               workers=args.workers, **config)
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / "flight.mcap"
             simulate_flight(cfg, path, progress=None)
-            rows = flight_rows(read_flight_log(path))
+            log = read_flight_log(path)
+            rows = rows_of(log)
         what = (f"fixed wing in gusts (turbulence 0.01 m/s^2), tactical IMU, 2x2 binned, 0.5 s, "
                 f"{args.flight_duration_s:.0f} s, seed {args.flight_seed}")
-    wall = time.perf_counter() - t0
-    print(f"== simulated flight: {what}; true vertical (fix-log --vertical truth)")
-    for key, name in (("gyro", "gyro path (frame path)"), ("previous", "point sources only")):
+    what += f" ({len(rows)} frames in {time.perf_counter() - t0:.0f} s wall)"
+    return rows, what, log.camera_info.line_time_s
+
+
+def print_flight_table(rows: list[dict], variants, all_suffix: str = "") -> None:
+    """Per body-rate bin and over the flight, each variant (key, name): frames fixed, error, NEES."""
+    for key, name in variants:
         print(f"-- {name}")
         for lo, hi in FLIGHT_RATE_BINS_DEG_S:
             print(f"   {lo:4.1f}-{hi:4.1f} deg/s  {flight_summary([r for r in rows if lo <= r['rate_deg_s'] < hi], key)}")
-        print(f"   {'all':15s}  {flight_summary(rows, key)}  (target mean NEES 1-3, ~86 % within 2 sigma)")
-    print(f"== flight: {len(rows)} frames in {wall:.0f} s wall")
+        print(f"   {'all':15s}  {flight_summary(rows, key)}{all_suffix}")
 
 
-def flight_rows(log) -> list[dict]:
-    """Each frame fixed by fix-log's own code (``logfix.fix_frame``), truth vertical, with and without the gyro."""
+def flight_rows(log, variants=(("gyro", None, True), ("previous", None, False)), attitude: bool = False) -> list[dict]:
+    """Each frame fixed by fix-log's own code (``logfix.fix_frame``), truth vertical, once per variant
+    (key, line time replacing the log's or None, use the gyro); ``attitude``: also each solved fix's
+    attitude error against the truth at the true mid-exposure (camera axes, arcsec; the plate model's)."""
+    from dataclasses import replace
+
     from starfusion.fix import FixOptions
+    from starfusion.fusion.plate_model import _slerp_R
     from starfusion.logfix import camera_motion, fix_frame
+    from starfusion.strapdown import so3_log
 
     camera = log.camera_info.to_camera_model()
     body_R_cam = log.transform("body", "star_camera").parent_R_child
     solver = default_solver()
     options = FixOptions(time_sigma_s=0.0)  # as fix-log --vertical truth
+    if attitude:
+        true_t = np.asarray(log.truth.metadata["frame_true_t_ns"], dtype=np.int64)
+        true_R = (_slerp_R(true_t, log.truth.t_ns, log.truth.ecef_quat_wxyz_body)
+                  @ np.asarray(log.truth.metadata["body_R_cam"]))
     rows = []
-    for frame in log.frames():
+    for k, frame in enumerate(log.frames()):
         lat, lon = truth_latlon(log, frame.t_ns)
         motion = camera_motion(log, frame, body_R_cam)
         row = {"rate_deg_s": math.degrees(float(np.linalg.norm(motion.rate_cam_rad_s))) if motion else float("nan")}
-        for key, use_gyro in (("gyro", True), ("previous", False)):
-            fix = fix_frame(log, frame, camera, body_R_cam, vertical="truth", sigma_up_arcsec=0.0, solver=solver,
+        for key, line_time_s, use_gyro in variants:
+            cam = camera if line_time_s is None else replace(camera, line_time_s=line_time_s)
+            fix = fix_frame(log, frame, cam, body_R_cam, vertical="truth", sigma_up_arcsec=0.0, solver=solver,
                             options=options, use_gyro=use_gyro)
             row[key] = outcome_at(fix, lat, lon)
+            if attitude and fix.ok and fix.ecef_R_cam is not None:
+                row[key]["att_arcsec"] = so3_log(true_R[k].T @ fix.ecef_R_cam) * 206264.806
         rows.append(row)
     return rows
 

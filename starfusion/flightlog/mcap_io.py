@@ -40,6 +40,8 @@ from starfusion.flightlog.types import (
     FlightLogTopics,
     GnssStream,
     ImuStream,
+    ROLLING_SHUTTER_DIRECTION_KEY,
+    ROLLING_SHUTTER_LINE_TIME_KEY,
     IssueKind,
     LogIssue,
     StaticTransform,
@@ -359,9 +361,15 @@ class _Collector:
         r["v"].append(float(m.exposure_s))
 
     def _add_camera_info(self, ch, m, msg, loc, i, schema) -> None:
+        meta = ch.metadata or {}
         try:
+            try:
+                line_time = float(meta.get(ROLLING_SHUTTER_LINE_TIME_KEY, 0.0))
+                direction = int(meta.get(ROLLING_SHUTTER_DIRECTION_KEY, 1))
+            except ValueError as exc:
+                raise InputError(f"rolling-shutter channel metadata {dict(meta)} is not numbers") from exc
             info = CameraInfo(int(m.width), int(m.height), np.asarray(m.k, dtype=np.float64), tuple(m.d), str(m.header.frame_id),
-                              str(m.distortion_model))
+                              str(m.distortion_model), line_time, direction)
         except InputError as exc:
             self.issues.append(LogIssue(ch.topic, i, IssueKind.CAMERA_INFO, f"unusable camera_info ({exc}); dropped", (i,)))
             return

@@ -16,8 +16,12 @@ from typing import Any, Iterator, Protocol, Sequence
 
 import numpy as np
 
-from starfusion.camera import CameraModel
+from starfusion.camera import MAX_LINE_TIME_S, CameraModel
 from starfusion.errors import InputError
+
+# camera_info channel metadata keys of the rolling shutter (docs/flight_log.md)
+ROLLING_SHUTTER_LINE_TIME_KEY = "starfusion.line_time_s"
+ROLLING_SHUTTER_DIRECTION_KEY = "starfusion.readout_direction"
 
 
 class IssueKind(enum.StrEnum):
@@ -232,7 +236,10 @@ class CameraInfo:
     K: (3, 3) intrinsics in pixels, OpenCV/ROS convention (pixel centres at
     integer coordinates, (0, 0) the centre of the top-left pixel, the same as
     docs/conventions.md). D: distortion coefficients of ``distortion_model``
-    ("plumb_bob": k1, k2, p1, p2, k3).
+    ("plumb_bob": k1, k2, p1, p2, k3). line_time_s / readout_direction: the
+    rolling shutter (``CameraModel``); sensor_msgs/CameraInfo has no field for
+    it, so the log carries it as the camera_info channel's metadata
+    (docs/flight_log.md; absent: a global shutter).
     """
 
     width_px: int
@@ -241,6 +248,8 @@ class CameraInfo:
     D: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
     frame_id: str = "star_camera"
     distortion_model: str = "plumb_bob"
+    line_time_s: float = 0.0
+    readout_direction: int = 1
 
     def __post_init__(self) -> None:
         if int(self.width_px) <= 0 or int(self.height_px) <= 0:
@@ -258,6 +267,12 @@ class CameraInfo:
         if not all(math.isfinite(c) for c in d):
             raise InputError(f"CameraInfo.D {d}: values must be finite")
         object.__setattr__(self, "D", d)
+        lt = float(self.line_time_s)
+        if not (math.isfinite(lt) and 0.0 <= lt <= MAX_LINE_TIME_S) or self.readout_direction not in (1, -1):
+            raise InputError(f"CameraInfo rolling shutter line_time_s={self.line_time_s}, readout_direction="
+                             f"{self.readout_direction}: pass 0 to {MAX_LINE_TIME_S} s and +1 or -1")
+        object.__setattr__(self, "line_time_s", lt)
+        object.__setattr__(self, "readout_direction", int(self.readout_direction))
 
     @property
     def is_calibrated(self) -> bool:
@@ -287,11 +302,19 @@ class CameraInfo:
             cx_px=float(self.K[0, 2]),
             cy_px=float(self.K[1, 2]),
             dist_coeffs=tuple(d),
+            line_time_s=self.line_time_s,
+            readout_direction=self.readout_direction,
         )
 
     @classmethod
     def from_camera_model(cls, model: CameraModel, frame_id: str = "star_camera") -> "CameraInfo":
-        return cls(model.width_px, model.height_px, model.K, tuple(model.dist_coeffs), frame_id, "plumb_bob")
+        return cls(model.width_px, model.height_px, model.K, tuple(model.dist_coeffs), frame_id, "plumb_bob",
+                   model.line_time_s, model.readout_direction)
+
+    def channel_metadata(self) -> dict[str, str]:
+        """The rolling shutter as the camera_info channel's metadata (docs/flight_log.md)."""
+        return {ROLLING_SHUTTER_LINE_TIME_KEY: repr(self.line_time_s),
+                ROLLING_SHUTTER_DIRECTION_KEY: str(self.readout_direction)}
 
     def same_as(self, other: "CameraInfo") -> bool:
         return (
@@ -301,6 +324,8 @@ class CameraInfo:
             and self.D == other.D
             and self.frame_id == other.frame_id
             and self.distortion_model == other.distortion_model
+            and self.line_time_s == other.line_time_s
+            and self.readout_direction == other.readout_direction
         )
 
 

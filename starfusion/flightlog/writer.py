@@ -341,7 +341,7 @@ class FlightLogWriter:
         K = info.K
         P = [K[0, 0], K[0, 1], K[0, 2], 0.0, K[1, 0], K[1, 1], K[1, 2], 0.0, 0.0, 0.0, 1.0, 0.0]
         self._write(
-            self._channel(self.topics.camera_info, msgs.CAMERA_INFO),
+            self._channel(self.topics.camera_info, msgs.CAMERA_INFO, metadata=info.channel_metadata()),
             t,
             {
                 "header": self._header(t, info.frame_id),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import warnings
+from dataclasses import replace
 from typing import Callable
 
 import numpy as np
@@ -54,7 +55,8 @@ def known_start_from_gnss(log, position_sigma_m: float = 10.0, velocity_sigma_m_
 def fuse_flight_log(log, config: FusionConfig = FusionConfig(), *, smooth: bool = True, solver=None,
                     start_from_gnss: bool = False,
                     progress: Callable[[str], None] | None = None,
-                    on_state: Callable | None = None) -> tuple[FusionResult, list]:
+                    on_state: Callable | None = None,
+                    gyro_motion: bool = True, rolling_shutter: bool = True) -> tuple[FusionResult, list]:
     """Run the estimator over ``log`` (a ``FlightLog``): every frame plate-solved at its turn.
 
     The log's own issues (``log.issues``, ``log.data_lost``) are the caller's to
@@ -63,6 +65,8 @@ def fuse_flight_log(log, config: FusionConfig = FusionConfig(), *, smooth: bool 
     Returns the result and the per-frame ``ZenithFix`` list (refused ones
     carry their reason). on_state(t_ns, position_ecef_m, cov_ecef_m2): each
     online state as it is estimated (``FusionOutput.online_state``).
+    gyro_motion / rolling_shutter False: the frames solved without the gyro's motion (point sources
+    only, as before trails were solved) / with the camera taken as a global shutter; for comparison.
     """
     from starfusion.fix import FixOptions, default_solver, zenith_fix
     from starfusion.logfix import camera_motion, frame_options
@@ -74,6 +78,8 @@ def fuse_flight_log(log, config: FusionConfig = FusionConfig(), *, smooth: bool 
     if log.n_frames == 0:
         raise InputError("the log has no /star_camera/image frames: nothing to fix the position with")
     camera = log.camera_info.to_camera_model()
+    if not rolling_shutter:
+        camera = replace(camera, line_time_s=0.0)
     body_R_cam = log.transform("body", "star_camera").parent_R_child
     solver = default_solver() if solver is None else solver
     baro = baro_heights(log)
@@ -90,7 +96,8 @@ def fuse_flight_log(log, config: FusionConfig = FusionConfig(), *, smooth: bool 
         last_frame[i] = frame
         up = np.array([0.0, 0.0, 1.0]) if up_cam is None else up_cam
         fix = zenith_fix(frame.image, frame.t_ns, camera, up_cam=up, solver=solver,
-                         options=frame_options(log, frame.t_ns, FixOptions()), motion=camera_motion(log, frame, body_R_cam))
+                         options=frame_options(log, frame.t_ns, FixOptions()),
+                         motion=camera_motion(log, frame, body_R_cam) if gyro_motion else None)
         fixes[i] = fix
         if not fix.ok or fix.ecef_R_cam is None:
             return None

@@ -64,6 +64,9 @@ class SensorModel:
     hot_pixel_fraction: float = 1e-5
     hot_pixel_mean_e_per_s: float = 500.0
     hot_pixel_seed: int = 178
+    # Rolling shutter: first row to last. ZWO quotes ~60 frames/s at full resolution (rows read over
+    # ~16 ms; not measured here); binning reads the same rows, so the binned row time doubles. 0: global.
+    readout_time_s: float = 0.016
 
     def __post_init__(self) -> None:
         positive = (
@@ -79,7 +82,7 @@ class SensorModel:
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v > 0):
                 raise InputError(f"SensorModel {name}={getattr(self, name)!r}: pass a finite positive number")
-        non_negative = ("bias_counts", "read_noise_e", "dark_current_e_per_s", "hot_pixel_mean_e_per_s")
+        non_negative = ("bias_counts", "read_noise_e", "dark_current_e_per_s", "hot_pixel_mean_e_per_s", "readout_time_s")
         for name in non_negative:
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v >= 0):
@@ -124,7 +127,9 @@ class SensorModel:
 
     def camera_model(self, dist_coeffs: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)) -> CameraModel:
         """Pinhole camera of this sensor and lens, principal point at the image centre."""
-        return CameraModel.from_focal(self.width_px, self.height_px, self.focal_px, dist_coeffs=tuple(dist_coeffs))
+        line_time = self.readout_time_s / (self.height_px - 1) if self.height_px > 1 else 0.0
+        return CameraModel.from_focal(self.width_px, self.height_px, self.focal_px, dist_coeffs=tuple(dist_coeffs),
+                                      line_time_s=line_time)
 
     def star_rate_e_per_s(self, mag_g: np.ndarray) -> np.ndarray:
         """Photo-electrons per second of stars of G magnitude ``mag_g`` above the atmosphere."""

@@ -42,6 +42,8 @@ class SimulationConfig:
     offset + jitter). deflection_*_arcsec: deflection of the vertical applied
     to gravity and to the sky seen (the plumb line defines the zenith).
     binning: 1 or 2 (2x2 binning of the star camera: a quarter of the pixels).
+    readout_time_s: the rolling shutter's first row to last (the ASI178MM's ~16 ms; 0 = a global
+    shutter); the log's camera_info carries the row time (docs/flight_log.md).
     baro_rate_hz 0 writes no /baro topic. The barometer measures
     ``starfusion.baro.pressure_pa_from_height_m(h + offset(t)) + noise``: h
     the true geodetic height, offset(t) a weather/QNH offset in m drawn once
@@ -70,6 +72,7 @@ class SimulationConfig:
     deflection_xi_arcsec: float = 0.0
     deflection_eta_arcsec: float = 0.0
     binning: int = 1
+    readout_time_s: float = 0.016
     baro_rate_hz: float = 10.0
     baro_noise_pa: float = 3.0
     baro_offset_sigma_m: float = 30.0
@@ -90,6 +93,9 @@ class SimulationConfig:
             raise InputError(f"exposure {self.exposure_s} s does not fit a {self.frame_rate_hz} Hz frame rate")
         if not (math.isfinite(self.baro_rate_hz) and 0 <= self.baro_rate_hz <= 1000):
             raise InputError(f"baro_rate_hz={self.baro_rate_hz}: pass 0 (no barometer) to 1000 Hz")
+        if not (math.isfinite(self.readout_time_s) and 0 <= self.readout_time_s <= min(0.5, self.exposure_s)):
+            raise InputError(f"readout_time_s={self.readout_time_s}: pass the rolling shutter's readout, 0 (global) "
+                             "to the exposure time (and at most 0.5 s)")
         for name in ("baro_noise_pa", "baro_offset_sigma_m", "baro_drift_m_per_h", "turbulence_m_s2"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
@@ -158,13 +164,16 @@ def stderr_progress(message: str) -> None:
     print(f"\r{message}", end="", file=sys.stderr, flush=True)
 
 
-def camera_for(binning: int) -> tuple[CameraModel, object]:
-    """The ZWO ASI178MM + 16 mm star camera (binned 2x2 on request) and its sensor model."""
+def camera_for(binning: int, readout_time_s: float | None = None) -> tuple[CameraModel, object]:
+    """The ZWO ASI178MM + 16 mm star camera (binned 2x2 on request) and its sensor model; readout_time_s
+    replaces the sensor's rolling-shutter readout (0: a global shutter)."""
     from dataclasses import replace
 
     from starfusion.sim import SensorModel
 
     sensor = SensorModel()
+    if readout_time_s is not None:
+        sensor = replace(sensor, readout_time_s=float(readout_time_s))
     if binning == 2:
         # 2x2 binning: 4.8 um pixels, 4x the charge per pixel, same read noise per read
         sensor = replace(sensor, name=sensor.name + ", 2x2 binned", width_px=sensor.width_px // 2,
@@ -222,7 +231,7 @@ def _frame_scene(cfg: SimulationConfig, traj, mount, t_s: float, t_ns: int, clou
     kwargs = dict(
         t_utc_ns=int(t_ns), latitude_deg=lat_astro, longitude_deg=(lon_astro + 180.0) % 360.0 - 180.0, height_m=h,
         enu_R_cam=enu_R_cam, exposure_s=cfg.exposure_s, angular_velocity_cam_rad_s=omega_cam,
-        rotation_path_cam_rad=_camera_path(traj, mount, t_s, cfg.exposure_s),
+        rotation_path_cam_rad=_camera_path(traj, mount, t_s, cfg.exposure_s + cfg.readout_time_s),
         pressure_hpa=1013.25 * math.exp(-max(h, 0.0) / 8434.5),
     )
     if clouded:
@@ -230,15 +239,18 @@ def _frame_scene(cfg: SimulationConfig, traj, mount, t_s: float, t_ns: int, clou
     return kwargs
 
 
-# Attitude samples across one exposure for the renderer (linear in between): 16 steps follow a roll into
-# a turn (rate changing over ~1 s) to a few arcseconds.
-_PATH_SAMPLES = 17
+# Attitude samples across one exposure for the renderer (linear in between): a quadratic angle's chord
+# error is alpha h^2 / 8, so 64 steps follow a small drone's roll-in (35 deg/s^2 over 0.5 s) to 1"
+# (16 steps: 16", and the exposure's ends, inside the span widened by a rolling shutter's readout, fall
+# between samples).
+_PATH_SAMPLES = 65
 
 
-def _camera_path(traj, mount, t_s: float, exposure_s: float) -> np.ndarray:
+def _camera_path(traj, mount, t_s: float, span_s: float) -> np.ndarray:
     """The camera's true rotation relative to the ground from mid-exposure to _PATH_SAMPLES times
-    across the exposure (rotation vectors in the mid-exposure camera frame; SkyScene.rotation_path_cam_rad)."""
-    taus = np.linspace(-0.5, 0.5, _PATH_SAMPLES) * exposure_s
+    across span_s (the exposure and the rolling shutter's readout; rotation vectors in the mid-exposure
+    camera frame; SkyScene.rotation_path_cam_rad)."""
+    taus = np.linspace(-0.5, 0.5, _PATH_SAMPLES) * span_s
     s = traj.sample(t_s + taus)
     ecef_R_cam = s.ecef_R_body @ mount.body_R_cam
     mid = ecef_R_cam[_PATH_SAMPLES // 2]
@@ -295,7 +307,7 @@ def simulate_flight(config: SimulationConfig, path: str | os.PathLike, *, progre
                            turbulence_m_s2=cfg.turbulence_m_s2)
     imu = synthesize_imu(traj, cfg.imu_rate_hz, cfg.imu_grade, np.random.default_rng(ss_imu), gravity=gravity)
     mount = camera_mount(np.random.default_rng(ss_mount), cfg.camera_misalignment_deg)
-    camera, sensor = camera_for(cfg.binning)
+    camera, sensor = camera_for(cfg.binning, cfg.readout_time_s)
 
     # frames: true mid-exposure times, from one exposure after the start
     if cfg.frame_rate_hz > 0:

@@ -106,7 +106,8 @@ def _finite(name: str, value, lo: float | None = None, hi: float | None = None, 
 class SkyScene:
     """One exposure: where, when, how the camera points, and the atmosphere.
 
-    t_utc_ns: mid-exposure, integer ns of POSIX UTC time.
+    t_utc_ns: mid-exposure (of the centre row, for a rolling shutter: the camera model's
+      ``line_time_s`` exposes each row at its own time), integer ns of POSIX UTC time.
     latitude_deg / longitude_deg / height_m: WGS84 site (astronomical = geodetic here).
     enu_R_cam: camera -> local ENU at mid-exposure (see ``enu_R_cam_from``).
     pressure_hpa: 0 switches refraction off; temperature_C, relative_humidity
@@ -117,7 +118,9 @@ class SkyScene:
     rotation_path_cam_rad: (K, 3), K odd >= 3, replaces the constant rate: the
       camera's rotation (rotation vectors, camera frame at mid-exposure,
       relative to the ground) from mid-exposure to K equally spaced times
-      from the exposure's start to its end (middle row zero); linear in
+      from the exposure's start to its end (middle row zero; a rolling
+      shutter's: from the first-read row's start to the last row's end, the
+      exposure widened by the camera's ``readout_time_s``); linear in
       between. A simulated flight passes its true attitude here (a rate that
       changes during the exposure: gusts, a roll into a turn).
     sky_mag_per_arcsec2: sky background (21 dark site, ~18 suburb, ~12
@@ -220,7 +223,8 @@ class RenderedFrame:
     """A rendered exposure and its truth. Star arrays are brightest first.
 
     image: (H, W) uint16, 16-bit output ADU.
-    x_px, y_px: true centroid at mid-exposure (docs/conventions.md pixels),
+    x_px, y_px: true centroid at mid-exposure (of the star's row, for a rolling shutter;
+      docs/conventions.md pixels),
       including stars just outside the image whose PSF reaches into it
       (``in_image`` marks centroids inside).
     ra_deg, dec_deg: ICRS astrometric place at the observation epoch (catalogue
@@ -410,9 +414,13 @@ def _geometry(
     pole_enu = np.array([0.0, math.cos(lat), math.sin(lat)])  # Earth's rotation axis seen from the site
     omega_enu = EARTH_ROTATION_RAD_S * pole_enu if with_motion else np.zeros(3)
     path = scene.rotation_path_cam_rad if with_motion else None
-    path_taus = None if path is None else np.linspace(-t_half, t_half, len(path))
-    turn_rad = float(np.linalg.norm(omega_cam)) * t_half if path is None else float(np.max(np.linalg.norm(path, axis=1)))
-    smear_rad = turn_rad + float(np.linalg.norm(omega_enu)) * t_half
+    # A rolling shutter exposes each row at its own time (camera.row_time_offset_s): the light comes
+    # over the exposure widened by the readout, which a given path spans (SkyScene).
+    rolling = with_motion and camera.line_time_s > 0.0
+    t_span = t_half + (0.5 * camera.readout_time_s if rolling else 0.0)
+    path_taus = None if path is None else np.linspace(-t_span, t_span, len(path))
+    turn_rad = float(np.linalg.norm(omega_cam)) * t_span if path is None else float(np.max(np.linalg.norm(path, axis=1)))
+    smear_rad = turn_rad + float(np.linalg.norm(omega_enu)) * t_span
 
     # One astropy call for the zenith, the boresight and a 5x5 grid of field rays.
     gx, gy = np.meshgrid(np.linspace(0, w - 1, 5), np.linspace(0, h - 1, 5))
@@ -478,11 +486,41 @@ def _geometry(
             turn = np.array([np.interp(t_s, path_taus, path[:, k]) for k in range(3)])
         return _rotvec_matrix(-turn) @ r_enu.T @ _rotvec_matrix(-omega_enu * t_s)
 
+    def rows_timed(v: np.ndarray, taus_s: np.ndarray):
+        """Pixels of (N, 3) ENU directions at exposure phases taus_s (K,) under the rolling shutter: row y
+        sees the sky at phase + row_time_offset_s(y), y where the star then is. Each star's path near
+        each phase is taken as quadratic (its velocity and acceleration from the neighbouring phases
+        when they are dense, else from positions half a readout either side: over the readout's
+        milliseconds the motion's third derivative leaves micro-pixels), and the row it is seen on
+        is found on it by a fixed point (a star crosses a row in far more than a line time)."""
+        def at(taus):
+            dirs = np.stack([v @ cam_rotation(t).T for t in taus], axis=1)  # (N, K, 3)
+            return _project(camera, dirs, r_max_norm)
+
+        x, y, ok = at(taus_s)
+        if len(taus_s) >= 5:
+            step = float(taus_s[1] - taus_s[0])
+            vx, vy = (np.gradient(a, step, axis=1, edge_order=2) for a in (x, y))
+            ax, ay = (np.gradient(a, step, axis=1, edge_order=2) for a in (vx, vy))
+        else:
+            h = max(0.5 * camera.readout_time_s, 1e-4)
+            (x0, y0, ok0), (x1, y1, ok1) = at(taus_s - h), at(taus_s + h)
+            vx, vy = (x1 - x0) / (2 * h), (y1 - y0) / (2 * h)
+            ax, ay = (x1 - 2 * x + x0) / h**2, (y1 - 2 * y + y0) / h**2
+            ok = ok & ok0 & ok1
+        dt = np.zeros_like(x)
+        for _ in range(3):
+            dt = camera.row_time_offset_s(y + vy * dt + 0.5 * ay * dt * dt)
+        return x + vx * dt + 0.5 * ax * dt * dt, y + vy * dt + 0.5 * ay * dt * dt, ok
+
     keep = alt > 0.0  # the ground hides stars below the horizon
-    x_mid, y_mid, ok_mid = _project(camera, v_enu @ r_enu, r_max_norm)
+    if rolling:
+        x_mid, y_mid, ok_mid = (a[:, 0] for a in rows_timed(v_enu, np.zeros(1)))
+    else:
+        x_mid, y_mid, ok_mid = _project(camera, v_enu @ r_enu, r_max_norm)
     keep &= ok_mid
     if smear_rad > 0:
-        ends = np.stack([v_enu @ cam_rotation(t).T for t in (-t_half, t_half)])
+        ends = np.stack([v_enu @ cam_rotation(t).T for t in (-t_span, t_span)])
         x_end, y_end, ok_end = _project(camera, ends, r_max_norm)
         keep &= ok_end.all(axis=0)
         path_px = np.hypot(x_end[0] - x_mid, y_end[0] - y_mid) + np.hypot(x_end[1] - x_mid, y_end[1] - y_mid)
@@ -506,8 +544,11 @@ def _geometry(
         # Mid-points of K equal slices of the exposure, symmetric about mid-exposure.
         k_all = n_sub * fine
         taus = ((np.arange(k_all) + 0.5) / k_all - 0.5) * scene.exposure_s
-        v_sub = np.stack([v_keep @ cam_rotation(t).T for t in taus], axis=1)  # (N, K, 3)
-        x_sub, y_sub, ok_sub = _project(camera, v_sub, r_max_norm)
+        if rolling:
+            x_sub, y_sub, ok_sub = rows_timed(v_keep, taus)
+        else:
+            v_sub = np.stack([v_keep @ cam_rotation(t).T for t in taus], axis=1)  # (N, K, 3)
+            x_sub, y_sub, ok_sub = _project(camera, v_sub, r_max_norm)
         if fine > 1:
             x_sub = x_sub.reshape(len(idx), n_sub, fine).mean(axis=2)
             y_sub = y_sub.reshape(len(idx), n_sub, fine).mean(axis=2)

@@ -244,7 +244,8 @@ class _Model:
 
 
 def _camera_like(c: CameraModel, fx: float, fy: float, cx: float, cy: float, dist: tuple[float, ...]) -> CameraModel:
-    return CameraModel(c.width_px, c.height_px, float(fx), float(fy), float(cx), float(cy), tuple(float(x) for x in dist))
+    # dataclasses.replace keeps what the fit does not touch (the rolling shutter's timing)
+    return replace(c, fx_px=float(fx), fy_px=float(fy), cx_px=float(cx), cy_px=float(cy), dist_coeffs=tuple(float(x) for x in dist))
 
 
 # Central-difference steps per parameter kind (rotation and scale ~1e-7 is
