@@ -210,3 +210,30 @@ def test_motion_path_goes_on_at_the_rate_beyond_the_exposure():
     with_path = CameraMotion(w, 0.5, path_cam_rad=path)
     t = np.array([-0.258, -0.1, 0.0, 0.254, 0.258])
     assert np.allclose(with_path.rotations(t), CameraMotion(w, 0.5).rotations(t), atol=1e-12)
+
+
+def test_cli_fix_takes_the_line_time_from_the_camera_file(turning, tmp_path, capsys):
+    import cv2
+
+    from starfusion.timeutil import format_utc_ns
+
+    frame, motion = turning
+    cv2.imwrite(str(tmp_path / "f.png"), frame.image)
+    rate = ",".join(f"{v:.9f}" for v in np.degrees(motion.rate_cam_rad_s))
+    up = ",".join(f"{v:.12f}" for v in frame.up_cam)
+    errors = {}
+    for name, cam in (("model", CAMERA), ("global", replace(CAMERA, line_time_s=0.0))):
+        (tmp_path / f"{name}.json").write_text(json.dumps(cam.to_dict()))
+        code = main(["fix", str(tmp_path / "f.png"), "--time", format_utc_ns(T_NS), "--camera", str(tmp_path / f"{name}.json"),
+                     f"--up={up}", f"--rate-deg-s={rate}", "--exposure-s", "0.5", "--json"])
+        out = json.loads(capsys.readouterr().out)
+        errors[name] = (code, out)
+    code, out = errors["model"]
+    assert code == 0 and out["status"] == "ok"
+    n, e = north_east_error_m(35.0, -106.0, out["latitude_deg"], out["longitude_deg"])
+    # the camera file's line time is used: within 3 sigma (the CLI's 1 ms clock sigma included)
+    assert math.hypot(n, e) < 3.0 * math.hypot(out["sigma_north_m"], out["sigma_east_m"])
+    code_g, out_g = errors["global"]
+    if out_g["status"] == "ok":
+        n2, e2 = north_east_error_m(35.0, -106.0, out_g["latitude_deg"], out_g["longitude_deg"])
+        assert math.hypot(n2, e2) > 2.0 * math.hypot(n, e)

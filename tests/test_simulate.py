@@ -77,6 +77,12 @@ def test_cli_simulate_and_log_info(tmp_path, capsys):
     assert main(["simulate", "-o", str(gusty), "--duration-s", "3", "--frame-rate-hz", "0",
                  "--turbulence-m-s2", "0.05"]) == 0
     assert json.loads(read_flight_log(gusty).metadata["starfusion"]["simulation"])["turbulence_m_s2"] == 0.05
+    # the rolling shutter: the ASI178MM's 16 ms readout by default, in the log's camera_info; 0 a global shutter
+    assert read_flight_log(gusty).camera_info.line_time_s == pytest.approx(0.016 / 2079)
+    assert main(["simulate", "-o", str(gusty), "--duration-s", "3", "--frame-rate-hz", "0", "--readout-ms", "0"]) == 0
+    assert read_flight_log(gusty).camera_info.line_time_s == 0.0
+    assert main(["simulate", "-o", str(gusty), "--readout-ms", "-1"]) == 2
+    assert "readout_time_s" in capsys.readouterr().err
     assert main(["simulate", "-o", str(gusty), "--turbulence-m-s2", "-1"]) == 2
     assert "turbulence_m_s2=-1.0: pass a finite number >= 0" in capsys.readouterr().err
 

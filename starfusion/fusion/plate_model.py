@@ -98,11 +98,11 @@ def modelled_observations(log, frame_t_ns: np.ndarray, rng: np.random.Generator,
 # noise above 10 deg/s is taken as the 5-10 bin's. Bins of fewer than 10 frames are marked.
 TURNS_TRAILS_BINNED = PlateModel(
     rate_bins=(
-        RateBin(0.5, 1.0, (0.65, 0.69, 1.09)),    # 134 frames
-        RateBin(3.0, 1.0, (3.7, 2.8, 7.5)),       # 8 frames
-        RateBin(5.0, 1.0, (2.63, 2.98, 5.80)),    # 50 frames
-        RateBin(10.0, 0.8, (2.5, 6.6, 12.3)),     # 4 frames (noise)
-        RateBin(20.0, 0.2, (2.5, 6.6, 12.3)),     # 4 frames (noise)
+        RateBin(0.5, 1.0, (0.64, 0.69, 1.10)),    # 134 frames
+        RateBin(3.0, 1.0, (3.8, 1.7, 8.1)),       # 8 frames
+        RateBin(5.0, 1.0, (2.64, 4.23, 5.20)),    # 50 frames
+        RateBin(10.0, 0.8, (2.4, 5.9, 13.3)),     # 4 frames (noise)
+        RateBin(20.0, 0.2, (2.4, 5.9, 13.3)),     # 4 frames (noise)
     ),
     name="turns, trails solved (2x2 binned, measured)",
 )
@@ -110,8 +110,8 @@ TURNS_TRAILS_BINNED = PlateModel(
 # 0.5 deg/s, none of the 66 above (nor 1 of 40 at 0.5-2 deg/s in tools/bench_smear.py).
 TURNS_POINT_SOURCES_BINNED = PlateModel(
     rate_bins=(
-        RateBin(0.5, 0.993, (1.15, 2.47, 3.86)),  # 134 frames
-        RateBin(90.0, 0.0, (1.15, 2.47, 3.86)),   # 66 frames, none solved
+        RateBin(0.5, 0.993, (1.06, 2.43, 3.77)),  # 134 frames
+        RateBin(90.0, 0.0, (1.06, 2.43, 3.77)),   # 66 frames, none solved
     ),
     name="turns, point sources only (2x2 binned, measured)",
 )
