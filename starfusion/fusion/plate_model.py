@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from starfusion.fusion.types import FrameObservation
-from starfusion.strapdown import matrix_from_quat_wxyz, so3_exp
+from starfusion.strapdown import matrix_from_quat_wxyz, so3_exp, so3_log
 
 ARCSEC = np.pi / 180 / 3600
 
@@ -35,9 +35,9 @@ class RateBin:
 class PlateModel:
     """Noise and refusal of a solved frame (1-sigma, camera axes x, y, boresight z).
 
-    Without ``rate_bins``: every frame up to ``max_rate_deg_s`` solved with ``sigma_cam_arcsec``
-    (still frames' noise). With them (measured on rendered frames in turns): each frame solved with
-    its bin's probability and noise, refused above the last bin.
+    Without ``rate_bins``: every frame up to ``max_rate_deg_s`` (the gyro's mean rate) solved with
+    ``sigma_cam_arcsec`` (still frames' noise). With them (measured on rendered frames in turns): each
+    frame solved with the probability and noise of its true body rate's bin, refused above the last.
     """
 
     sigma_cam_arcsec: tuple[float, float, float] = (0.25, 0.25, 1.6)
@@ -71,11 +71,22 @@ def modelled_observations(log, frame_t_ns: np.ndarray, rng: np.random.Generator,
     body_R_cam = np.asarray(truth.metadata["body_R_cam"], dtype=np.float64)
     R_b = _slerp_R(np.asarray(frame_t_ns, np.int64), truth.t_ns, truth.ecef_quat_wxyz_body)
     imu = log.imu
+    t_arr = np.asarray(frame_t_ns, np.int64)
+    if model.rate_bins:
+        # the true body rate over the exposure (what smears the frame; a consumer gyro's 0.5 deg/s bias
+        # would put every frame in a turning bin)
+        half = int(model.exposure_s * 5e8)
+        R0 = _slerp_R(t_arr - half, truth.t_ns, truth.ecef_quat_wxyz_body)
+        R1 = _slerp_R(t_arr + half, truth.t_ns, truth.ecef_quat_wxyz_body)
+        true_rates = np.degrees(np.linalg.norm(so3_log(np.einsum("nji,njk->nik", R0, R1)), axis=-1)) / model.exposure_s
     out: list[FrameObservation | None] = []
-    for t, Rb in zip(frame_t_ns, R_b):
-        lo = np.searchsorted(imu.t_ns, t - int(model.exposure_s * 5e8))
-        hi = np.searchsorted(imu.t_ns, t + int(model.exposure_s * 5e8))
-        rate = np.degrees(np.linalg.norm(imu.gyro_body_rad_s[lo:hi].mean(axis=0))) if hi > lo else 0.0
+    for k, (t, Rb) in enumerate(zip(frame_t_ns, R_b)):
+        if model.rate_bins:
+            rate = float(true_rates[k])
+        else:  # the still model as it always was: the gyro's mean
+            lo = np.searchsorted(imu.t_ns, t - int(model.exposure_s * 5e8))
+            hi = np.searchsorted(imu.t_ns, t + int(model.exposure_s * 5e8))
+            rate = np.degrees(np.linalg.norm(imu.gyro_body_rad_s[lo:hi].mean(axis=0))) if hi > lo else 0.0
         p_solved, sigmas = model.at_rate(float(rate))
         sig = np.asarray(sigmas) * ARCSEC
         noise = rng.standard_normal(3) * sig
