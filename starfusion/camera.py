@@ -123,11 +123,13 @@ class CameraModel:
         """First row to last: how much later the last-read row is exposed than the first."""
         return self.line_time_s * (self.height_px - 1)
 
-    def row_time_offset_s(self, y_px) -> np.ndarray:
+    def row_time_offset_s(self, y_px, line_time_s: float | None = None) -> np.ndarray:
         """When row ``y_px`` is exposed relative to the frame's stamp (the centre row's mid-exposure,
-        docs/conventions.md); zeros for a global shutter."""
+        docs/conventions.md); zeros for a global shutter. line_time_s replaces the camera's (a trial
+        value in ``calibrate``, unchecked)."""
         y = np.asarray(y_px, dtype=np.float64)
-        return self.readout_direction * self.line_time_s * (y - 0.5 * (self.height_px - 1))
+        lt = self.line_time_s if line_time_s is None else float(line_time_s)
+        return self.readout_direction * lt * (y - 0.5 * (self.height_px - 1))
 
     @property
     def has_distortion(self) -> bool:

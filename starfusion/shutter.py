@@ -42,8 +42,7 @@ def xy_at_stamp_px(xy_px: np.ndarray, camera: CameraModel, motion: "CameraMotion
     """(N, 2) pixels measured on their rows -> where the stars were at the stamp. line_time_s replaces
     the camera's (``calibrate`` tries values; it may be any real number there)."""
     xy = np.asarray(xy_px, dtype=np.float64).reshape(-1, 2)
-    lt = camera.line_time_s if line_time_s is None else float(line_time_s)
-    dt = camera.readout_direction * lt * (xy[:, 1] - 0.5 * (camera.height_px - 1))
+    dt = camera.row_time_offset_s(xy[:, 1], line_time_s)
     rays = camera.pixels_to_rays_cam(xy)
     return camera.rays_cam_to_pixels(np.einsum("nij,nj->ni", so3_exp(turn_since_stamp_rad(motion, dt)), rays))
 

@@ -233,7 +233,7 @@ def trail_nodes_px(camera: CameraModel, xy_px: np.ndarray, motion: CameraMotion,
         # line_time x (its row - the mid's row) later than tau (a 12 deg/s trail along the rows is 1 %
         # longer); two fixed-point steps (a star crosses a row in far more than a line time)
         for _ in range(2):
-            t = taus[None, :] + camera.readout_direction * camera.line_time_s * (out[..., 1] - xy[:, None, 1])
+            t = taus[None, :] + camera.row_time_offset_s(out[..., 1]) - camera.row_time_offset_s(xy[:, None, 1])
             t = np.where(np.isfinite(t), t, taus[None, :])
             Rt = motion.rotations(t.ravel()).reshape(len(xy), n_nodes, 3, 3)
             out = _project(camera, np.einsum("nj,nkji->nki", rays, Rt))
