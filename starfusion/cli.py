@@ -210,7 +210,9 @@ def _add_fix(sub) -> None:
     p.add_argument("--rate-deg-s", default=None,
                    help="the camera's rotation rate during the exposure, X,Y,Z deg/s in the camera frame (a gyro's, "
                         "inertial): stars smeared into trails are found and measured at mid-exposure; needs --exposure-s")
-    p.add_argument("--exposure-s", type=float, default=None, help="exposure time, s (with --rate-deg-s)")
+    p.add_argument("--exposure-s", type=float, default=None,
+                   help="exposure time, s: with --rate-deg-s; alone, the rate is measured from the trails "
+                        "(a frame of round stars is fixed as still)")
     p.add_argument("--height-m", type=float, default=0.0, help="height above the ellipsoid")
     p.add_argument("--pressure-hpa", type=float, default=None,
                    help="air pressure for refraction of the stars (default standard at --height-m; 0 = none)")
@@ -244,21 +246,24 @@ def _camera_for(image_path: str, focal_px, cx, cy, dist, camera_file):
     return loaded, CameraModel.from_focal(loaded.width_px, loaded.height_px, focal_px, cx, cy, dist or (0.0,) * 5)
 
 
-def _motion(rate_text: str | None, exposure_s: float | None):
-    """--rate-deg-s X,Y,Z and --exposure-s as a CameraMotion (None without a rate)."""
+def _motion(rate_text: str | None, exposure_s: float | None, *, image_rate: bool = False):
+    """--rate-deg-s X,Y,Z and --exposure-s as a CameraMotion (None without a rate; with image_rate an
+    exposure alone is allowed: the rate is then measured from the trails)."""
     from starfusion.errors import InputError
     from starfusion.smear import CameraMotion
 
     if rate_text is None:
-        if exposure_s is not None:
+        if exposure_s is not None and not image_rate:
             raise InputError("--exposure-s is used with --rate-deg-s: pass the camera's rate too (or leave both out)")
+        if exposure_s is not None and not (math.isfinite(exposure_s) and 0.0 < exposure_s <= 60.0):
+            raise InputError(f"--exposure-s {exposure_s!r}: pass the exposure time in seconds (0 < t <= 60)")
         return None
     if exposure_s is None:
         raise InputError("--rate-deg-s needs the exposure time: pass --exposure-s SECONDS")
     return CameraMotion(tuple(math.radians(v) for v in _floats(rate_text, (3,), "--rate-deg-s")), exposure_s)
 
 
-def _fix_one(image_path, t_text, focal_px, cx, cy, up_text, dist, args, motion=None):
+def _fix_one(image_path, t_text, focal_px, cx, cy, up_text, dist, args, motion=None, exposure_s=None):
     from starfusion.fix import default_solver, zenith_fix
     from starfusion.timeutil import parse_utc_ns
 
@@ -271,7 +276,7 @@ def _fix_one(image_path, t_text, focal_px, cx, cy, up_text, dist, args, motion=N
     fix = zenith_fix(
         loaded, t_ns, cam, up_cam=up,
         sigma_up_arcsec=args.sigma_up_arcsec, height_m=args.height_m, solver=default_solver(args.solver),
-        options=_fix_options(args), motion=motion,
+        options=_fix_options(args), motion=motion, exposure_s=exposure_s if motion is None else None,
     )
     out = fix.to_dict()
     out["solve_time_ms"] = (_time.perf_counter() - t0) * 1e3  # from the file, decode included
@@ -288,9 +293,10 @@ def _cmd_fix(args) -> int:
     if not args.image or not args.time:
         raise InputError("pass IMAGE --time UTC --focal-px F (or --manifest FILE.csv)")
     dist = _floats(args.dist, (4, 5), "--dist") if args.dist else None
-    motion = _motion(args.rate_deg_s, args.exposure_s)
+    motion = _motion(args.rate_deg_s, args.exposure_s, image_rate=True)
     out = {"image": args.image,
-           **_fix_one(args.image, args.time, args.focal_px, args.cx_px, args.cy_px, args.up, dist, args, motion)}
+           **_fix_one(args.image, args.time, args.focal_px, args.cx_px, args.cy_px, args.up, dist, args, motion,
+                      args.exposure_s)}
     if args.json:
         print(json.dumps(out))
     elif out["status"] == "ok":
@@ -298,6 +304,9 @@ def _cmd_fix(args) -> int:
         print(f"longitude {out['longitude_deg']:+.7f} deg (east positive) 1-sigma {out['sigma_east_m']:.1f} m east")
         print(f"{out['stars_matched']} of {out['stars_detected']} stars matched ({out['solver']}), "
               f"fit {out['plate_rmse_arcsec']:.2f}\" RMS, {out['solve_time_ms']:.0f} ms")
+        if out.get("rate_source") == "image":
+            print("camera rate from the trails (deg/s, camera frame, up to its sign): "
+                  + ",".join(f"{v:+.4f}" for v in out["rate_cam_deg_s"]))
     else:
         print(f"refused: {out['reason']}")
     return 0 if out["status"] == "ok" else 1
@@ -363,10 +372,10 @@ def _cmd_fix_manifest(args) -> int:
             up_text = args.up if all(v is None for v in up) else ",".join(str(v) for v in up)
             rate = [_row_float(row, k) for k in ("rate_x_deg_s", "rate_y_deg_s", "rate_z_deg_s")]
             rate_text = args.rate_deg_s if all(v is None for v in rate) else ",".join(str(v) for v in rate)
-            exposure = _row_float(row, "exposure_s")
-            motion = _motion(rate_text, args.exposure_s if exposure is None else exposure)
+            exposure = args.exposure_s if _row_float(row, "exposure_s") is None else _row_float(row, "exposure_s")
+            motion = _motion(rate_text, exposure, image_rate=True)
             out = _fix_one(image_path, (row.get("utc") or "").strip(), _row_float(row, "focal_px"), _row_float(row, "cx"),
-                           _row_float(row, "cy"), up_text, None, args, motion)
+                           _row_float(row, "cy"), up_text, None, args, motion, exposure)
         except (StarfusionError, ValueError) as exc:
             out = {"status": "refused", "reason": f"manifest line {i}: {exc}"}
         record = {"image": image, **{k: None for k in MANIFEST_OUTPUT}, **out}

@@ -129,6 +129,10 @@ class ZenithFix:
     attitude_cov_cam_rad2: np.ndarray | None = field(default=None, repr=False)
     # the frame's detected stars (also for refused frames that had any): star-flow factors use them
     stars: StarList | None = field(default=None, repr=False)
+    # the camera's rate the stars were measured with (camera frame, inertial) and where it came from:
+    # "gyro", "given", "image" (the trails alone, ``starfusion.image_rate``); None / "" for a still frame
+    rate_cam_rad_s: np.ndarray | None = field(default=None, repr=False)
+    rate_source: str = ""
 
     @property
     def ok(self) -> bool:
@@ -164,6 +168,8 @@ class ZenithFix:
             "solver": self.solver,
             "eop_source": self.eop_source,
             "solve_time_ms": num(self.solve_time_ms),
+            "rate_source": self.rate_source,
+            "rate_cam_deg_s": None if self.rate_cam_rad_s is None else np.degrees(self.rate_cam_rad_s).tolist(),
         }
 
 
@@ -323,6 +329,11 @@ def fix_from_plate(
             f"final fit residual {rmse_arcsec:.1f}\" RMS exceeds {max_rmse:.1f}\": wrong focal length, "
             "strong uncorrected distortion or a false match", t_utc_ns, t0, **common,
         )
+    if motion is not None and camera.line_time_s > 0.0 and stars.cov_px2 is not None:
+        inl = fit.inlier
+        rows = _rows_disagree(xy[inl], fit.residuals_px[inl], np.asarray(stars.cov_px2)[idx[inl]], fit.camera, motion)
+        if rows:
+            return _refused(rows, t_utc_ns, t0, **common)
 
     zen_cirs = cirs_R_cam @ up
     # covariance of the zenith direction: attitude (camera frame, right-multiplied) and the vertical
@@ -413,8 +424,8 @@ def measure_stars(loaded: "LoadedImage", camera: CameraModel, motion: "CameraMot
     at_stamp False: the stars where their rows saw them, for it to fit the line time)."""
     from starfusion.detect import assess_frame, detect_stars
     from starfusion.shutter import stars_at_stamp
-    from starfusion.smear import (MIN_TRAIL_PX, SHORT_FALLBACK_PX, TRAIL_MIN_SNR, MotionMismatch, detect_trails,
-                                   refit_short_trails)
+    from starfusion.smear import (MIN_TRAIL_PX, SHORT_FALLBACK_PX, TRAIL_MIN_SNR, MotionMismatch, check_short_trails,
+                                   detect_trails, refit_short_trails)
 
     length_px = motion.trail_length_px(camera) if motion is not None else 0.0
     trails = length_px >= MIN_TRAIL_PX
@@ -439,6 +450,11 @@ def measure_stars(loaded: "LoadedImage", camera: CameraModel, motion: "CameraMot
                 motion = None
     if not trails:
         stars = detect_stars(loaded.pixels, saturation_adu=loaded.saturation_adu)
+        if motion is not None and length_px >= MIN_TRAIL_PX:
+            try:  # trails longer than the motion's: the camera turned faster than its rate says
+                check_short_trails(loaded.pixels, stars, camera, motion)
+            except MotionMismatch as exc:
+                return MeasuredStars(stars, False, None, str(exc) if trail_reason is None else f"{trail_reason}; {exc}")
         if motion is not None:
             stars = refit_short_trails(loaded.pixels, stars, camera, motion, saturation_adu=loaded.saturation_adu)
         quality = assess_frame(stars, saturation_adu=loaded.saturation_adu, min_good_stars=options.min_stars_matched)
@@ -462,6 +478,7 @@ def zenith_fix(
     solver: PlateSolver | None = None,
     options: FixOptions = FixOptions(),
     motion: "CameraMotion | None" = None,
+    exposure_s: float | None = None,
 ) -> ZenithFix:
     """Fix from one frame. ``image``: a 2-D array (ADU), a ``LoadedImage`` or a FITS/PNG/TIFF file, path or bytes.
 
@@ -473,6 +490,10 @@ def zenith_fix(
     e.g. from the gyro): trails of ``smear.MIN_TRAIL_PX`` or more are found and
     measured at mid-exposure by ``smear.detect_trails``; None: a still camera. With a motion, a
     rolling-shutter camera's stars are moved to the stamp's attitude (``starfusion.shutter``).
+    exposure_s: with no motion, the rate is measured from the frame's trails
+    (``starfusion.image_rate``; a frame of round stars is fixed as still). Its sign is not in the
+    trails: with a rolling shutter both are tried and the one the plate fits better is kept (the
+    other's fix within the covariance when the fit cannot tell them apart).
     """
     from starfusion.imageio import LoadedImage, as_image, read_image
     from starfusion.smear import CameraMotion
@@ -494,17 +515,87 @@ def zenith_fix(
             f"image is {loaded.width_px}x{loaded.height_px} px but the camera model is "
             f"{camera.width_px}x{camera.height_px}: pass the intrinsics of this image"
         )
+    solver = default_solver() if solver is None else solver
+    args = (loaded, t_utc_ns, camera, up, sigma_up_arcsec, height_m, solver, options, t0)
+    if motion is None and exposure_s is not None:
+        return _fix_with_image_rate(*args, exposure_s)
+    return _fix_measured(*args, motion)
+
+
+def _fix_measured(loaded, t_utc_ns, camera, up, sigma_up_arcsec, height_m, solver, options, t0, motion) -> ZenithFix:
     measured = measure_stars(loaded, camera, motion, options)
     stars, motion = measured.stars, measured.motion
+    rate = {} if motion is None else {"rate_cam_rad_s": motion.rate_cam_rad_s, "rate_source": motion.source}
     if measured.reason:
-        return _refused(measured.reason, t_utc_ns, t0, stars_detected=len(stars), stars=stars)
-    solver = default_solver() if solver is None else solver
+        return _refused(measured.reason, t_utc_ns, t0, stars_detected=len(stars), stars=stars, **rate)
     plate = solver.solve(stars, camera, t_utc_ns)
     fix = fix_from_plate(
         plate, stars, t_utc_ns, camera, up_cam=up, sigma_up_arcsec=sigma_up_arcsec, height_m=height_m, options=options, t0=t0,
         motion=motion, trails=measured.trails,
     )
-    return replace(fix, stars=stars)
+    return replace(fix, stars=stars, **rate)
+
+
+# A rolling shutter's rows see the rate: the apparent-place fit's residuals against row time give the
+# rate's error (shutter.rate_error_from_rows). Refused beyond the 99.9 % point of chi-square in 3 DOF,
+# with the motion's own sigma, 5 % of the rate and 0.1 deg/s (the models' imperfections: a hovering
+# drone's frames show up to 0.15 deg/s about the boresight, 0.016 px at the field's edge) added in
+# quadrature. Measured on 24 rendered frames, 1-10 deg/s: chi-square 0.1-9 with the right rate, 25-880
+# with its sign flipped (off by 2 w), which otherwise gave fixes up to 1.5 km off with NEES 9-11.
+_ROWS_CHI2_3DOF = 16.3
+_ROWS_RATE_FLOOR = 0.05
+_ROWS_RATE_FLOOR_RAD_S = math.radians(0.1)
+
+
+def _rows_disagree(xy_px, residual_px, cov_px2, camera: CameraModel, motion) -> str:
+    """Why the rows refuse the rate the stars were moved with ("" when they agree or cannot tell)."""
+    from starfusion.shutter import rate_error_from_rows
+
+    got = rate_error_from_rows(xy_px, residual_px, cov_px2, camera)
+    if got is None:
+        return ""
+    dw, cov = got
+    floor2 = (motion.rate_sigma_rad_s**2 + (_ROWS_RATE_FLOOR * float(np.linalg.norm(motion.rate_cam_rad_s))) ** 2
+              + _ROWS_RATE_FLOOR_RAD_S**2)
+    chi2 = float(dw @ np.linalg.solve(cov + floor2 * np.eye(3), dw))
+    if chi2 <= _ROWS_CHI2_3DOF:
+        return ""
+    w = np.degrees(motion.rate_cam_rad_s)
+    return (f"the rolling shutter's rows disagree with the camera rate ({', '.join(f'{v:+.3f}' for v in w)} deg/s): "
+            f"they put it off by {', '.join(f'{v:+.3f}' for v in np.degrees(dw))} deg/s (chi-square {chi2:.0f}, 3 DOF); "
+            "pass the rate during this exposure (gyro, camera frame, inertial; its sign as the camera turns)")
+
+
+# With a rolling shutter the two signs of an image's rate move the rows' stars opposite ways; the plate
+# fit of the wrong one is this much worse, or the sign is taken as unknown (measured at 0.4-7 deg/s, 2x2
+# binned ASI178MM: 3.6-5x worse, or refused)
+_SIGN_RMSE_RATIO = 1.5
+
+
+def _fix_with_image_rate(loaded, t_utc_ns, camera, up, sigma_up_arcsec, height_m, solver, options, t0, exposure_s):
+    """``zenith_fix`` with the rate measured from the frame's trails (``starfusion.image_rate``)."""
+    from starfusion.earth import north_east_error_m
+    from starfusion.image_rate import estimate_rate
+
+    args = (loaded, t_utc_ns, camera, up, sigma_up_arcsec, height_m, solver, options, t0)
+    est = estimate_rate(loaded.pixels, camera, exposure_s, saturation_adu=loaded.saturation_adu)
+    if est.rate_cam_rad_s is None:
+        fix = _fix_measured(*args, None)
+        if fix.ok or est.still:
+            return fix
+        return replace(fix, reason=f"{fix.reason}; no rate from the trails: {est.reason}")
+    signs = (1.0,) if camera.line_time_s == 0.0 else (1.0, -1.0)
+    fixes = [_fix_measured(*args, est.motion(sign)) for sign in signs]
+    ok = sorted((f for f in fixes if f.ok), key=lambda f: f.plate_rmse_arcsec)
+    if not ok:
+        return fixes[0]
+    best = ok[0]
+    if len(ok) == 2 and ok[1].plate_rmse_arcsec < _SIGN_RMSE_RATIO * best.plate_rmse_arcsec:
+        # the rows do not tell the sign: the other fix is as likely, so the covariance spans it
+        n, e = north_east_error_m(best.latitude_deg, best.longitude_deg, ok[1].latitude_deg, ok[1].longitude_deg)
+        d = np.array([float(n), float(e)])
+        best = replace(best, covariance_ne_m2=best.covariance_ne_m2 + np.outer(d, d))
+    return replace(best, solve_time_ms=(time.perf_counter() - t0) * 1e3)
 
 
 SOLVERS = ("tetra3rs", "astrometry")

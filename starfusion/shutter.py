@@ -58,3 +58,40 @@ def stars_at_stamp(stars: StarList, camera: CameraModel, motion: "CameraMotion")
     if stars.cov_px2 is not None:
         moved = replace(moved, cov_px2=np.asarray(stars.cov_px2) + var_px2[:, None, None] * np.eye(2)[None])
     return moved
+
+
+def rate_error_from_rows(xy_px: np.ndarray, residual_px: np.ndarray, cov_px2: np.ndarray,
+                         camera: CameraModel) -> tuple[np.ndarray, np.ndarray] | None:
+    """What a plate fit's residuals (measured minus predicted, px, at the stars' positions xy_px, with
+    their (N, 2, 2) covariance) say the rate used for ``stars_at_stamp`` is off by: (dw, cov), rad/s,
+    camera frame; None with fewer than 6 stars or no spread in row time.
+
+    A star seen dt after the stamp and moved with rate w where the camera turned at w_true is off by
+    (w - w_true) dt x d, so its residual is -dt A dw with A = J(d) [d]x (the pinhole's derivative
+    times the cross-product matrix); the fitted attitude may still be off by a small rotation (A phi),
+    fitted alongside. Weighted by each star's covariance (scaled up by the fit's own chi-square when
+    that is above 1). The residuals must be those of the apparent-place fit (refraction and
+    aberration squeeze the field unevenly: against the catalogue's places they look like a roll rate
+    of 0.2 deg/s, measured). A sign-flipped rate is off by 2 w: a shear of 2 w dt, one binned pixel
+    at the field's edge at 1 deg/s."""
+    from starfusion.fusion.measurements.star_trail import trail_design
+
+    xy = np.asarray(xy_px, dtype=np.float64).reshape(-1, 2)
+    r = np.asarray(residual_px, dtype=np.float64).reshape(-1, 2)
+    if len(xy) < 6 or not np.all(np.isfinite(r)):
+        return None
+    dt = camera.row_time_offset_s(xy[:, 1])
+    if float(np.ptp(dt)) <= 0.0:
+        return None
+    A = trail_design(camera, xy[:, 0], xy[:, 1], 1.0)
+    D = np.concatenate((A, -dt[:, None, None] * A), axis=2)  # (n, 2, 6): phi, dw
+    L = np.linalg.cholesky(np.linalg.inv(np.asarray(cov_px2, dtype=np.float64)))  # whitening: L^T r
+    Dw = np.einsum("nji,njk->nik", L, D).reshape(-1, 6)
+    rw = np.einsum("nji,nj->ni", L, r).reshape(-1)
+    info = Dw.T @ Dw
+    if np.linalg.cond(info) > 1e14:
+        return None
+    x = np.linalg.solve(info, Dw.T @ rw)
+    chi2 = float(np.sum((Dw @ x - rw) ** 2)) / max(len(rw) - 6, 1)
+    cov = np.linalg.inv(info) * max(chi2, 1.0)
+    return x[3:], cov[3:, 3:]

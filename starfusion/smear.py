@@ -2,7 +2,7 @@
 
 Pure numpy/OpenCV on one frame (pixels: docs/conventions.md). Given the
 camera's inertial angular velocity over the exposure (``CameraMotion``: from
-the gyro or given; not yet estimated from the image alone), every
+the gyro, given, or measured from the trails by ``starfusion.image_rate``), every
 star's trail is predicted, found with a filter matched to it, and measured
 at mid-exposure with a covariance that follows the trail:
 
@@ -32,6 +32,12 @@ at mid-exposure with a covariance that follows the trail:
 4. Clean-up: fits that converge onto a stronger star's trail, fits worse
    than ``MAX_TRAIL_CHI2`` (blends, a rate that does not match the trails)
    and faint fits are dropped.
+5. The rate checked (``MotionMismatch``): the brightest trails' fitted length
+   and turn against the prediction, and the light beyond their predicted ends
+   (a rate under the true one fits pieces of the real trails); short trails
+   measured as point sources get the second check (``check_short_trails``).
+   A sign-flipped rate draws the same trails; a rolling shutter's rows tell it
+   (``starfusion.shutter.rate_error_from_rows``, in the fix).
 
 The PSF sigma is fitted on the brightest trails when not given.
 """
@@ -489,17 +495,15 @@ def _matched_filter(img: np.ndarray, camera: CameraModel, motion: CameraMotion, 
     ty, tx = _tiles(camera, motion, sigma_px)
     out = np.empty_like(img)
     sig_b = math.sqrt(sigma_px**2 / binning**2 + (1.0 - 1.0 / binning**2) / 12.0)
-    for i in range(ty):
-        for j in range(tx):
-            y0, y1 = i * h // ty, (i + 1) * h // ty
-            x0, x1 = j * w // tx, (j + 1) * w // tx
-            centre = np.array([[(x0 + x1) / 2 * binning, (y0 + y1) / 2 * binning]])
-            path = trail_nodes_px(camera, centre, motion)[0]
-            k = _kernel((path - path[_N_NODES // 2]) / binning, sig_b)
-            m = k.shape[0] // 2
-            ya, yb, xa, xb = max(y0 - m, 0), min(y1 + m, h), max(x0 - m, 0), min(x1 + m, w)
-            f = cv2.filter2D(img[ya:yb, xa:xb], cv2.CV_32F, k, borderType=cv2.BORDER_REFLECT)
-            out[y0:y1, x0:x1] = f[y0 - ya:y1 - ya, x0 - xa:x1 - xa]
+    tiles = [(i * h // ty, (i + 1) * h // ty, j * w // tx, (j + 1) * w // tx) for i in range(ty) for j in range(tx)]
+    centres = np.array([[(x0 + x1) / 2 * binning, (y0 + y1) / 2 * binning] for y0, y1, x0, x1 in tiles])
+    paths = trail_nodes_px(camera, centres, motion)  # all tiles at once: one rotation set, not one per tile
+    for (y0, y1, x0, x1), path in zip(tiles, paths):
+        k = _kernel((path - path[_N_NODES // 2]) / binning, sig_b)
+        m = k.shape[0] // 2
+        ya, yb, xa, xb = max(y0 - m, 0), min(y1 + m, h), max(x0 - m, 0), min(x1 + m, w)
+        f = cv2.filter2D(img[ya:yb, xa:xb], cv2.CV_32F, k, borderType=cv2.BORDER_REFLECT)
+        out[y0:y1, x0:x1] = f[y0 - ya:y1 - ya, x0 - xa:x1 - xa]
     sample = out[::2, ::2]
     med = float(np.median(sample))
     mad = 1.4826 * float(np.median(np.abs(sample - med)))
@@ -804,36 +808,175 @@ def _shape_fit(p: _Pixels, da, dn, flux, b, sigma, bg_var, inv_gain, iters: int 
     return x[:, 4], np.sqrt(cov[:, 4, 4]) * scale, x[:, 5], np.sqrt(cov[:, 5, 5]) * scale
 
 
+# A rate well under the true one predicts trails shorter than the real ones, and pieces of the real
+# trails fit as trails of the predicted length (the length fit sees no end within its window): given
+# half the rate, 1 of 140 frames was fixed 38 km off (NEES 7,000, measured). The light beyond each
+# predicted end tells: the median over the check stars (a fainter star's trail in one box does not
+# refuse a frame) of the larger end's share of the light along the trail's middle, ~0 with the right
+# rate, ~1 with half of it.
+_BEYOND_MAX_SHARE = 0.5
+
+
+def _light_beyond_ends(img, bg, camera, motion, centres, sigma) -> tuple[float, float, int]:
+    """Median over the stars of the larger share of light beyond the predicted ends (the mean signal
+    along the trail's own curve continued past each end, over the mean along its middle half), its
+    median noise, and the number of stars it was measured on. The curve past the ends is the
+    motion's rate and change carried on (a rate under the true one: the real trail lies there)."""
+    from scipy.ndimage import map_coordinates
+
+    T = motion.exposure_s
+    h, w = img.shape
+    ends = trail_nodes_px(camera, centres, motion, n_nodes=3)
+    length = float(np.median(np.linalg.norm(ends[:, 2] - ends[:, 0], axis=1)))
+    if not np.isfinite(length) or length <= 0.0:
+        return 0.0, math.inf, 0
+    speed = length / T  # px/s along the trail
+    t_gap = (2.5 * sigma + 1.0) / speed  # past the end's PSF tail
+    t_ext = max(0.25 * T, 4.0 * sigma / speed)
+    span = T + 2.0 * (t_gap + t_ext)
+    longer = replace(motion, exposure_s=span, path_cam_rad=None, smooth_path_cam_rad=None)
+    k = int(np.clip(2.0 * length * span / T, 9, 4001)) | 1  # nodes ~0.5 px apart
+    tau = np.linspace(-0.5, 0.5, k) * span
+    nodes = trail_nodes_px(camera, centres, longer, n_nodes=k)  # (N, k, 2)
+    d = np.gradient(nodes, axis=1)
+    nrm = np.stack((-d[..., 1], d[..., 0]), axis=-1) / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
+    off = 0.8 * sigma
+    pts = np.concatenate([nodes + o * nrm for o in (-off, 0.0, off)], axis=1)  # (N, 3k, 2)
+    t3 = np.tile(tau, 3)
+    inside = np.all(np.isfinite(pts), axis=-1) & (pts[..., 0] >= 0) & (pts[..., 1] >= 0) & (pts[..., 0] <= w - 1) & (pts[..., 1] <= h - 1)
+    safe = np.where(inside[..., None], pts, 0.0)
+    v = map_coordinates(img, [safe[..., 1].ravel(), safe[..., 0].ravel()], order=1, mode="nearest").reshape(inside.shape)
+    v = v - bg.level_at(safe[..., 0].ravel(), safe[..., 1].ravel()).reshape(inside.shape)
+    noise = float(bg.median_sigma_adu)
+    zones = {"middle": np.abs(t3) <= 0.25 * T,
+             "start": (t3 <= -(0.5 * T + t_gap)) & (t3 >= -(0.5 * T + t_gap + t_ext)),
+             "end": (t3 >= 0.5 * T + t_gap) & (t3 <= 0.5 * T + t_gap + t_ext)}
+    shares, sigmas = [], []
+    for i in range(len(centres)):
+        def mean(zone):
+            sel = zones[zone] & inside[i] & np.isfinite(v[i])
+            n = int(np.count_nonzero(sel))
+            # samples ~0.5 px apart on 3 lines: about n / 2 independent pixels
+            return (float(np.mean(v[i][sel])), noise / math.sqrt(max(0.5 * n, 1.0))) if n >= 12 else (math.nan, math.nan)
+
+        along, along_sigma = mean("middle")
+        if not np.isfinite(along) or along < 5.0 * along_sigma:  # no trail there to compare with
+            continue
+        side = [(m / along, s_ / along) for m, s_ in (mean("start"), mean("end")) if np.isfinite(m)]
+        if side:
+            share, s_ = max(side)
+            shares.append(share)
+            sigmas.append(s_)
+    if not shares:
+        return 0.0, math.inf, 0
+    return float(np.median(shares)), float(np.median(sigmas)), len(shares)
+
+
+def _trail_shapes(img, bg, sat, camera, motion, centres, sigma, bg_var, inv_gain, reach):
+    """Each trail's fitted length scale and turn about its middle, their 1-sigma, and which stars they
+    are (rows of ``centres``)."""
+    paths = trail_nodes_px(camera, centres, motion)
+    out = [[], [], [], [], []]
+    for p in _gather(img, bg, sat, centres, paths, reach):
+        f = _fit(p, sigma, bg_var, inv_gain, iters=4)
+        fitted = _shape_fit(p, f["da"], f["dn"], f["flux"], np.zeros(len(f["da"])), sigma, bg_var, inv_gain)
+        for arr, v in zip(out, fitted + (p.rows,)):
+            arr.extend(np.asarray(v).tolist())
+    scale, s_sig, turn, t_sig, rows = (np.asarray(a, dtype=np.float64) for a in out)
+    ok = np.isfinite(scale) & np.isfinite(turn) & np.isfinite(s_sig) & np.isfinite(t_sig)
+    return scale[ok], s_sig[ok], turn[ok], t_sig[ok], rows[ok].astype(np.int64)
+
+
 def _check_motion(img, bg, sat, camera, motion, centres, sigma, bg_var, inv_gain, reach) -> None:
-    """Raise MotionMismatch when the brightest trails are not of the predicted length and direction, or
-    when fewer than three can be measured: an unchecked rate could place every star wrong, so such a
-    frame is refused, not guessed. Not caught: a rate well under the true one can fit pieces of the
-    real trails as trails of the predicted length (1 of 140 frames given half the rate, measured)."""
+    """Raise MotionMismatch when the brightest trails are not of the predicted length and direction,
+    when light goes on beyond their predicted ends, or when fewer than three can be measured: an
+    unchecked rate could place every star wrong, so such a frame is refused, not guessed."""
     if len(centres) < 3:
         raise MotionMismatch(f"only {len(centres)} star trail(s) found to check the given rate against (3 needed): "
                              "a longer exposure or a slower turn gives more")
-    paths = trail_nodes_px(camera, centres, motion)
-    scales, s_sig, turns, t_sig = [], [], [], []
-    for p in _gather(img, bg, sat, centres, paths, reach):
-        f = _fit(p, sigma, bg_var, inv_gain, iters=4)
-        out = _shape_fit(p, f["da"], f["dn"], f["flux"], np.zeros(len(f["da"])), sigma, bg_var, inv_gain)
-        for arr, v in zip((scales, s_sig, turns, t_sig), out):
-            arr.extend(np.asarray(v).tolist())
-    scale, turn = np.array(scales), np.array(turns)
-    ds = np.hypot(np.array(s_sig), _SHAPE_FLOOR_SCALE)
-    dt = np.hypot(np.array(t_sig), _SHAPE_FLOOR_TURN_RAD)
-    ok = np.isfinite(scale) & np.isfinite(turn) & np.isfinite(ds) & np.isfinite(dt)
-    if ok.sum() < 3:
-        raise MotionMismatch(f"only {int(ok.sum())} star trail(s) could be measured to check the given rate against "
+    share, share_sigma, n_share = _light_beyond_ends(img, bg, camera, motion, centres, sigma)
+    if n_share >= 3 and share > _BEYOND_MAX_SHARE and share > 3.0 * share_sigma:
+        raise MotionMismatch(
+            f"the star trails go on beyond the ends the given rate ({np.degrees(np.linalg.norm(motion.rate_cam_rad_s)):.2f} deg/s) "
+            f"predicts ({100 * share:.0f} % of their light there, median of {n_share}): the rate is too low; pass the "
+            "camera's rate during this exposure (gyro, camera frame, inertial)"
+        )
+    scale, s_sig, turn, t_sig, _ = _trail_shapes(img, bg, sat, camera, motion, centres, sigma, bg_var, inv_gain, reach)
+    if len(scale) < 3:
+        raise MotionMismatch(f"only {len(scale)} star trail(s) could be measured to check the given rate against "
                              "(3 needed): a longer exposure or a slower turn gives more")
-    chi2 = float(np.mean(((scale[ok] - 1.0) / ds[ok]) ** 2 + (turn[ok] / dt[ok]) ** 2) / 2.0)
+    ds = np.hypot(s_sig, _SHAPE_FLOOR_SCALE)
+    dt = np.hypot(t_sig, _SHAPE_FLOOR_TURN_RAD)
+    chi2 = float(np.mean(((scale - 1.0) / ds) ** 2 + (turn / dt) ** 2) / 2.0)
     if chi2 > _SHAPE_MAX_CHI2:
         raise MotionMismatch(
-            f"the star trails are {np.median(scale[ok]):.2f}x the length and turned {np.degrees(np.median(turn[ok])):+.1f} deg "
+            f"the star trails are {np.median(scale):.2f}x the length and turned {np.degrees(np.median(turn)):+.1f} deg "
             f"from what the given rate ({np.degrees(np.linalg.norm(motion.rate_cam_rad_s)):.2f} deg/s) predicts "
             f"(chi-square {chi2:.0f} per degree of freedom): pass the camera's rate during this exposure (gyro, "
             "camera frame, inertial), or none to treat the frame as still"
         )
+
+
+def check_short_trails(pixels: np.ndarray, stars: StarList, camera: CameraModel, motion: CameraMotion, *,
+                       background=None) -> None:
+    """Raise MotionMismatch when light goes on beyond the predicted ends of the brightest point-source
+    detections' trails: the short-trail path (``refit_short_trails``) would otherwise fit trails twice
+    the predicted length as pieces (given half the rate, a 0.75 deg/s frame was fixed 5.9 km off with
+    NEES 11,000, measured). Silent with fewer than 3 unsaturated detections."""
+    from starfusion.detect import estimate_background
+
+    img = np.asarray(pixels, dtype=np.float32)
+    bg = estimate_background(img) if background is None else background
+    use = np.flatnonzero(~np.asarray(stars.saturated, bool))
+    use = use[np.argsort(-np.asarray(stars.snr)[use])][:_CHECK_STARS]
+    if len(use) < 3:
+        return
+    share, share_sigma, n_share = _light_beyond_ends(img, bg, camera, motion, stars.xy_px[use], _DEFAULT_PSF_SIGMA_PX)
+    if n_share >= 3 and share > _BEYOND_MAX_SHARE and share > 3.0 * share_sigma:
+        raise MotionMismatch(
+            f"the stars' trails go on beyond the ends the given rate ({np.degrees(np.linalg.norm(motion.rate_cam_rad_s)):.2f} deg/s) "
+            f"predicts ({100 * share:.0f} % of their light there, median of {n_share}): the rate is too low; pass the "
+            "camera's rate during this exposure (gyro, camera frame, inertial)"
+        )
+
+
+@dataclass(frozen=True)
+class TrailShapes:
+    """Trails measured against a motion's prediction: at xy_px (N, 2), the predicted trail vector
+    predicted_px (N, 2; end minus start, px), the measured length over the predicted (scale) and the
+    turn about the trail's middle (rad, image plane, x toward y), each with its 1-sigma."""
+
+    xy_px: np.ndarray
+    predicted_px: np.ndarray
+    scale: np.ndarray
+    scale_sigma: np.ndarray
+    turn_rad: np.ndarray
+    turn_sigma_rad: np.ndarray
+
+    def __len__(self) -> int:
+        return int(len(self.scale))
+
+
+def measure_trail_shapes(pixels: np.ndarray, camera: CameraModel, motion: CameraMotion, xy_px: np.ndarray, *,
+                         saturation_adu: float | None = None, background=None) -> TrailShapes:
+    """The length and direction of the trails at ``xy_px`` (mid-exposure, e.g. ``detect_trails``'
+    brightest) against those ``motion`` predicts; the PSF sigma fitted on them."""
+    from starfusion.detect import estimate_background
+
+    img = np.asarray(pixels, dtype=np.float32)
+    bg = estimate_background(img) if background is None else background
+    xy = np.asarray(xy_px, dtype=np.float64).reshape(-1, 2)
+    bg_var = max(bg.median_sigma_adu, 1e-6) ** 2
+    sat = None if saturation_adu is None else float(saturation_adu)
+    reach = _BAND_SIGMAS * _DEFAULT_PSF_SIGMA_PX + 1.5
+    paths = trail_nodes_px(camera, xy, motion)
+    fits = [_fit(p, _DEFAULT_PSF_SIGMA_PX, bg_var, 0.0, iters=8, fit_sigma=True) for p in _gather(img, bg, sat, xy, paths, reach)]
+    sig = np.concatenate([f["sigma"][np.isfinite(f["sigma"]) & (f["chi2"] < 2 * MAX_TRAIL_CHI2)] for f in fits] or [np.zeros(0)])
+    sigma = float(np.clip(np.median(sig), 0.3, 20.0)) if len(sig) else _DEFAULT_PSF_SIGMA_PX
+    reach = _BAND_SIGMAS * sigma + 1.5
+    scale, s_sig, turn, t_sig, rows = _trail_shapes(img, bg, sat, camera, motion, xy, sigma, bg_var, 0.0, reach)
+    ends = trail_nodes_px(camera, xy[rows], motion, n_nodes=3)
+    return TrailShapes(xy[rows], ends[:, 2] - ends[:, 0], scale, s_sig, turn, t_sig)
 
 
 def detect_trails(

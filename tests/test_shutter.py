@@ -140,6 +140,34 @@ def test_fix_in_a_turn_takes_the_rolling_shutter_into_account(turning):
     assert not blind.ok or _error_m(blind)[0] > 2.0 * err + 50.0, (err, blind.reason or _error_m(blind))
 
 
+def test_rows_give_back_the_rates_error():
+    # stars over the field whose rows saw the sky off by dw x d dt (dt their row's time), plus a small
+    # attitude error and centroid noise: the rows' fit returns dw within its covariance
+    from starfusion.fusion.measurements.star_trail import trail_design
+    from starfusion.shutter import rate_error_from_rows
+
+    rng = np.random.default_rng(4)
+    xy = np.column_stack((rng.uniform(0, CAMERA.width_px, 40), rng.uniform(0, CAMERA.height_px, 40)))
+    A = trail_design(CAMERA, xy[:, 0], xy[:, 1], 1.0)
+    dt = CAMERA.row_time_offset_s(xy[:, 1])
+    dw_true, phi = np.radians([0.3, -0.5, 0.8]), np.radians([2.0, -1.0, 3.0]) / 3600.0
+    sigma = 0.1
+    r = A @ phi - dt[:, None] * (A @ dw_true) + rng.normal(0.0, sigma, (40, 2))
+    dw, cov = rate_error_from_rows(xy, r, np.tile(sigma**2 * np.eye(2), (40, 1, 1)), CAMERA)
+    e = dw - dw_true
+    assert e @ np.linalg.solve(cov, e) < 16.3
+    assert rate_error_from_rows(xy[:5], r[:5], np.tile(np.eye(2), (5, 1, 1)), CAMERA) is None  # too few
+    assert rate_error_from_rows(xy, r, np.tile(np.eye(2), (40, 1, 1)), replace(CAMERA, line_time_s=0.0)) is None
+
+
+def test_a_flipped_rate_is_refused_by_the_rows(turning):
+    frame, motion = turning
+    assert zenith_fix(frame.image, T_NS, CAMERA, up_cam=frame.up_cam, motion=motion, options=EXACT_STAMP).ok
+    flipped = zenith_fix(frame.image, T_NS, CAMERA, up_cam=frame.up_cam, motion=CameraMotion(-motion.rate_cam_rad_s, 0.5),
+                         options=EXACT_STAMP)
+    assert not flipped.ok
+
+
 def test_calibrate_fits_the_line_time_from_turning_frames(tmp_path, capsys):
     from starfusion.calibrate import CalibrationFrame, calibrate_camera
     from starfusion.fix import default_solver

@@ -145,6 +145,32 @@ def test_a_wrong_rate_is_refused_not_guessed(smeared, factor):
     assert not fix.ok
 
 
+def test_a_rate_under_the_true_one_is_caught_by_the_light_beyond_the_trails_ends(smeared):
+    # half the rate predicts trails half as long: pieces of the real ones fit as trails of that length,
+    # which the length fit (it sees no end in its window) cannot tell; the light beyond the ends does
+    from starfusion.smear import MotionMismatch
+
+    frame, motion = smeared
+    with pytest.raises(MotionMismatch, match="beyond the ends"):
+        detect_trails(frame.image, CAMERA, CameraMotion(0.5 * motion.rate_cam_rad_s, 0.5), saturation_adu=65535)
+    assert len(detect_trails(frame.image, CAMERA, motion, saturation_adu=65535)) >= 25
+
+
+def test_half_the_rate_of_short_trails_is_refused():
+    # 0.75 deg/s: 22 px trails; half the rate predicts 11 px, which the trail detector finds too few of
+    # and the point-source path would fit as pieces of the real ones (5.9 km off, measured)
+    from starfusion.fix import measure_stars
+    from starfusion.imageio import as_image
+
+    axis = np.array([1.0, 0.4, 0.0])
+    frame = _render(0.75, axis, seed=11)
+    rate = _gyro_rate(frame, axis / np.linalg.norm(axis) * math.radians(0.75))
+    half = measure_stars(as_image(frame.image), CAMERA, CameraMotion(0.5 * rate, 0.5), EXACT_STAMP)
+    assert "beyond the ends" in half.reason
+    right = measure_stars(as_image(frame.image), CAMERA, CameraMotion(rate, 0.5), EXACT_STAMP)
+    assert right.reason == "" and right.motion is not None
+
+
 def test_short_trails_refitted_along_their_bent_path():
     # a rate that changes during the exposure bends the path: the point-source centroid finds its
     # core, tens of arcseconds from mid-exposure; the refit along the predicted path does not
@@ -221,7 +247,7 @@ def test_cli_fix_with_the_rate(smeared, tmp_path, capsys):
 
 @pytest.mark.parametrize("extra, message", [
     (["--rate-deg-s", "1,2,3"], "--exposure-s"),
-    (["--exposure-s", "0.5"], "--rate-deg-s"),
+    (["--exposure-s", "-1"], "--exposure-s"),
     (["--rate-deg-s", "1,2", "--exposure-s", "0.5"], "--rate-deg-s"),
     (["--rate-deg-s", "1,2,3", "--exposure-s", "-1"], "exposure"),
 ])

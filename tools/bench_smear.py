@@ -9,8 +9,10 @@ at random sites and times 2020-2027, tilted up to 20 deg, the camera turning
 about a random axis at a rate drawn uniformly in each bin (deg/s):
 0-0.5, 0.5-1, 1-2, 2-5, 5-10, 10-20. Each frame is fixed twice with the true
 vertical: with the rate given (``zenith_fix(motion=CameraMotion(...))``, the
-gyro's reading in a flight log), and as before this work (no rate: the
-point-source detector). A fix is "false" when its north/east error is beyond
+gyro's reading in a flight log), with no rate but the exposure time (the rate
+measured from the trails, ``zenith_fix(exposure_s=...)``: also how far that
+rate is off, and whether its sign was right), and as before this work (no
+rate: the point-source detector). A fix is "false" when its north/east error is beyond
 3 sigma of its covariance (an honest one puts 1.1 % there) and "gross" beyond
 5 sigma (3.7e-6).
 
@@ -144,6 +146,16 @@ def run_case(case: Case) -> dict:
     if case.group in ("rate", "time"):
         fix = zenith_fix(frame.image, case.t_ns, camera, up_cam=frame.up_cam)
         out["previous"] = outcome(fix, case)
+    if case.group == "rate":  # no rate given: measured from the trails (starfusion.image_rate)
+        t0 = time.perf_counter()
+        fix = zenith_fix(frame.image, case.t_ns, camera, up_cam=frame.up_cam, exposure_s=case.exposure_s)
+        out["image"] = outcome(fix, case)
+        out["image_ms"] = (time.perf_counter() - t0) * 1e3
+        if fix.ok and fix.rate_cam_rad_s is not None:
+            w = fix.rate_cam_rad_s
+            sign = 1.0 if w @ rate > 0 else -1.0
+            out["image"]["rate_err"] = float(np.linalg.norm(sign * w - rate) / np.linalg.norm(rate))
+            out["image"]["sign_ok"] = sign > 0
     if case.group == "time":  # the same frame fixed again, timed on a warm solver
         t0 = time.perf_counter()
         zenith_fix(frame.image, case.t_ns, camera, up_cam=frame.up_cam, motion=CameraMotion(rate, case.exposure_s))
@@ -171,6 +183,16 @@ def still_time_ms(binning: int, seed: int, repeats: int = 5) -> float:
         zenith_fix(frame.image, case.t_ns, camera, up_cam=frame.up_cam)
         times.append((time.perf_counter() - t0) * 1e3)
     return statistics.median(times)
+
+
+def _image_rate_text(rows: list[dict]) -> str:
+    """The rate measured from the trails against the true one, on the frames fixed with it."""
+    ok = [r["image"] for r in rows if r.get("image", {}).get("ok") and "rate_err" in r["image"]]
+    if not ok:
+        return ""
+    wrong = sum(not r["sign_ok"] for r in ok)
+    return (f"  rate off {100 * statistics.median(r['rate_err'] for r in ok):.2f} % (median), sign wrong {wrong}, "
+            f"{statistics.median(r['image_ms'] for r in rows if 'image_ms' in r) / 1e3:.1f} s")
 
 
 def load_solver() -> None:
@@ -248,6 +270,7 @@ def main() -> None:
             target = TARGETS.get((lo, hi)) if binning == 2 else None
             aim = f"  (target >= {100 * target:.0f} % solved)" if target else ""
             print(f"   {lo:4.1f}-{hi:4.1f} deg/s  rate given {summarise(rows, 'given')}{aim}")
+            print(f"   {'':15s}  from image {summarise(rows, 'image')}{_image_rate_text(rows)}")
             print(f"   {'':15s}  previous   {summarise(rows, 'previous')}")
     times = [r["time_ms"] for r in results if "time_ms" in r]
     print(f"== fix time, 6 MP frame at 5 deg/s, one core: median {statistics.median(times):.0f} ms over {len(times)} frames "
