@@ -423,13 +423,14 @@ def measure_stars(loaded: "LoadedImage", camera: CameraModel, motion: "CameraMot
     """Detect and measure a frame's stars (``zenith_fix``'s first step; ``calibrate`` shares it, with
     at_stamp False: the stars where their rows saw them, for it to fit the line time)."""
     from starfusion.detect import assess_frame, detect_stars
+    from starfusion.image_rate import smear_length_px
     from starfusion.shutter import stars_at_stamp
     from starfusion.smear import (MIN_TRAIL_PX, SHORT_FALLBACK_PX, TRAIL_MIN_SNR, MotionMismatch, check_short_trails,
                                    detect_trails, refit_short_trails)
 
     length_px = motion.trail_length_px(camera) if motion is not None else 0.0
     trails = length_px >= MIN_TRAIL_PX
-    trail_reason = None
+    trail_reason, dropped = None, False
     if trails:
         mismatch = False
         try:
@@ -447,9 +448,16 @@ def measure_stars(loaded: "LoadedImage", camera: CameraModel, motion: "CameraMot
             # too few short ones found: point sources measured with the motion (without it a rate's change
             # and the rolling shutter put a 0.2 deg/s frame 380 m off, measured)
             if mismatch or length_px > SHORT_FALLBACK_PX:
-                motion = None
+                motion, dropped = None, True
     if not trails:
         stars = detect_stars(loaded.pixels, saturation_adu=loaded.saturation_adu)
+        if dropped:
+            # tried as still only if it looks still: smeared stars measured as points put the fix where
+            # the camera lingered (a pull-up at 6 deg/s^2 was fixed 21 km off with NEES 3e5, measured)
+            smear = smear_length_px(loaded.pixels, stars)
+            if np.isfinite(smear) and smear > SHORT_FALLBACK_PX:
+                return MeasuredStars(stars, False, None, f"{trail_reason}; as a still frame: its stars are smeared "
+                                     f"(median {smear:.0f} px), so they are not measured as points")
         if motion is not None and length_px >= MIN_TRAIL_PX:
             try:  # trails longer than the motion's: the camera turned faster than its rate says
                 check_short_trails(loaded.pixels, stars, camera, motion)
@@ -538,12 +546,13 @@ def _fix_measured(loaded, t_utc_ns, camera, up, sigma_up_arcsec, height_m, solve
 
 # A rolling shutter's rows see the rate: the apparent-place fit's residuals against row time give the
 # rate's error (shutter.rate_error_from_rows). Refused beyond the 99.9 % point of chi-square in 3 DOF,
-# with the motion's own sigma, 5 % of the rate and 0.1 deg/s (the models' imperfections: a hovering
-# drone's frames show up to 0.15 deg/s about the boresight, 0.016 px at the field's edge) added in
-# quadrature. Measured on 24 rendered frames, 1-10 deg/s: chi-square 0.1-9 with the right rate, 25-880
-# with its sign flipped (off by 2 w), which otherwise gave fixes up to 1.5 km off with NEES 9-11.
+# with the motion's own sigma, 25 % of the rate and 0.1 deg/s added in quadrature: the check is for
+# gross errors (a flipped sign is off by 2 w: measured 1.7-2.1 w on 24 rendered frames at 1-10 deg/s,
+# which otherwise gave fixes up to 1.5 km off with NEES 9-11); the models' own imperfections reach
+# 0.5-0.6 w in pull-ups (6 deg/s^2, the rate 0 to 3 deg/s within the exposure) and 0.15 deg/s about
+# the boresight on a hovering drone (0.016 px at the field's edge), measured.
 _ROWS_CHI2_3DOF = 16.3
-_ROWS_RATE_FLOOR = 0.05
+_ROWS_RATE_FLOOR = 0.25
 _ROWS_RATE_FLOOR_RAD_S = math.radians(0.1)
 
 
@@ -568,7 +577,7 @@ def _rows_disagree(xy_px, residual_px, cov_px2, camera: CameraModel, motion) -> 
 
 # With a rolling shutter the two signs of an image's rate move the rows' stars opposite ways; the plate
 # fit of the wrong one is this much worse, or the sign is taken as unknown (measured at 0.4-7 deg/s, 2x2
-# binned ASI178MM: 3.6-5x worse, or refused)
+# binned ASI178MM: 3.6-5x worse, or refused by the rows)
 _SIGN_RMSE_RATIO = 1.5
 
 

@@ -818,51 +818,62 @@ _BEYOND_MAX_SHARE = 0.5
 
 
 def _light_beyond_ends(img, bg, camera, motion, centres, sigma) -> tuple[float, float, int]:
-    """Median over the stars of the larger share of light beyond the predicted ends (the mean signal
-    along the trail's own curve continued past each end, over the mean along its middle half), its
-    median noise, and the number of stars it was measured on. The curve past the ends is the
-    motion's rate and change carried on (a rate under the true one: the real trail lies there)."""
+    """Median over the stars of the larger share of light beyond the predicted ends, its median noise,
+    and the number of stars it was measured on. Beyond an end: where the trail would be were the
+    rotation twice the predicted one (each point of the end's outer half of the path twice as far
+    from the middle), leaving out what lies within the PSF's reach of the predicted trail itself (a
+    path that folds back at a rate reversal); the share is the mean signal there over the mean along
+    the middle half of the predicted trail, on three lines 0.8 PSF sigma apart."""
     from scipy.ndimage import map_coordinates
 
-    T = motion.exposure_s
     h, w = img.shape
     ends = trail_nodes_px(camera, centres, motion, n_nodes=3)
-    length = float(np.median(np.linalg.norm(ends[:, 2] - ends[:, 0], axis=1)))
+    length = float(np.nanmedian(np.linalg.norm(ends[:, 2] - ends[:, 0], axis=1)))
     if not np.isfinite(length) or length <= 0.0:
         return 0.0, math.inf, 0
-    speed = length / T  # px/s along the trail
-    t_gap = (2.5 * sigma + 1.0) / speed  # past the end's PSF tail
-    t_ext = max(0.25 * T, 4.0 * sigma / speed)
-    span = T + 2.0 * (t_gap + t_ext)
-    longer = replace(motion, exposure_s=span, path_cam_rad=None, smooth_path_cam_rad=None)
-    k = int(np.clip(2.0 * length * span / T, 9, 4001)) | 1  # nodes ~0.5 px apart
-    tau = np.linspace(-0.5, 0.5, k) * span
-    nodes = trail_nodes_px(camera, centres, longer, n_nodes=k)  # (N, k, 2)
-    d = np.gradient(nodes, axis=1)
-    nrm = np.stack((-d[..., 1], d[..., 0]), axis=-1) / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
-    off = 0.8 * sigma
-    pts = np.concatenate([nodes + o * nrm for o in (-off, 0.0, off)], axis=1)  # (N, 3k, 2)
-    t3 = np.tile(tau, 3)
-    inside = np.all(np.isfinite(pts), axis=-1) & (pts[..., 0] >= 0) & (pts[..., 1] >= 0) & (pts[..., 0] <= w - 1) & (pts[..., 1] <= h - 1)
-    safe = np.where(inside[..., None], pts, 0.0)
-    v = map_coordinates(img, [safe[..., 1].ravel(), safe[..., 0].ravel()], order=1, mode="nearest").reshape(inside.shape)
-    v = v - bg.level_at(safe[..., 0].ravel(), safe[..., 1].ravel()).reshape(inside.shape)
+    k = int(np.clip(2.0 * length, 81, 801)) | 1  # nodes under 0.5 px apart
+    nodes = trail_nodes_px(camera, centres, motion, n_nodes=k)  # (N, k, 2), equal times
+    tau = np.linspace(-0.5, 0.5, k)
+    gap = 2.0 * sigma + 0.5  # the end's PSF tail
     noise = float(bg.median_sigma_adu)
-    zones = {"middle": np.abs(t3) <= 0.25 * T,
-             "start": (t3 <= -(0.5 * T + t_gap)) & (t3 >= -(0.5 * T + t_gap + t_ext)),
-             "end": (t3 >= 0.5 * T + t_gap) & (t3 <= 0.5 * T + t_gap + t_ext)}
-    shares, sigmas = [], []
-    for i in range(len(centres)):
-        def mean(zone):
-            sel = zones[zone] & inside[i] & np.isfinite(v[i])
-            n = int(np.count_nonzero(sel))
-            # samples ~0.5 px apart on 3 lines: about n / 2 independent pixels
-            return (float(np.mean(v[i][sel])), noise / math.sqrt(max(0.5 * n, 1.0))) if n >= 12 else (math.nan, math.nan)
+    off = 0.8 * sigma
 
-        along, along_sigma = mean("middle")
-        if not np.isfinite(along) or along < 5.0 * along_sigma:  # no trail there to compare with
+    def sample(pts):
+        """Background-subtracted values along pts (M, 2) and across it; NaN outside the frame."""
+        d = np.gradient(pts, axis=0)
+        nrm = np.column_stack((-d[:, 1], d[:, 0])) / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+        p = np.concatenate([pts + o * nrm for o in (-off, 0.0, off)])
+        inside = np.all(np.isfinite(p), axis=1) & (p[:, 0] >= 0) & (p[:, 1] >= 0) & (p[:, 0] <= w - 1) & (p[:, 1] <= h - 1)
+        p = p[inside]
+        if len(p) < 12:
+            return None
+        v = map_coordinates(img, [p[:, 1], p[:, 0]], order=1, mode="nearest") - bg.level_at(p[:, 0], p[:, 1])
+        v = v[np.isfinite(v)]
+        # independent pixels: ~1.5 per px of the line's length (the 3 lines span ~2 px across)
+        arc = float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)))
+        return (float(np.mean(v)), noise / math.sqrt(max(1.5 * arc, 1.0))) if len(v) >= 12 else None
+
+    shares, sigmas = [], []
+    for path in nodes:
+        if not np.all(np.isfinite(path)):
             continue
-        side = [(m / along, s_ / along) for m, s_ in (mean("start"), mean("end")) if np.isfinite(m)]
+        mid = path[k // 2]
+        middle = sample(path[np.abs(tau) <= 0.25])
+        if middle is None or middle[0] < 5.0 * middle[1]:  # no trail there to compare with
+            continue
+        side = []
+        for outer in (tau <= -0.25, tau >= 0.25):
+            rel = path[outer] - mid
+            far = float(np.max(np.linalg.norm(rel, axis=1)))
+            if far <= 0.0:
+                continue
+            # twice the rotation; for short trails far enough to clear the end's PSF by 3 px
+            scale = max(2.0, 1.0 + (gap + 3.0) / far)
+            q = mid + scale * rel
+            clear = np.min(np.linalg.norm(q[:, None, :] - path[None, :, :], axis=2), axis=1) > gap
+            got = sample(q[clear]) if clear.sum() >= 4 else None
+            if got is not None:
+                side.append((got[0] / middle[0], got[1] / middle[0]))
         if side:
             share, s_ = max(side)
             shares.append(share)

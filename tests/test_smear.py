@@ -156,7 +156,7 @@ def test_a_rate_under_the_true_one_is_caught_by_the_light_beyond_the_trails_ends
     assert len(detect_trails(frame.image, CAMERA, motion, saturation_adu=65535)) >= 25
 
 
-def test_half_the_rate_of_short_trails_is_refused():
+def test_half_or_twice_the_rate_of_short_trails_is_refused():
     # 0.75 deg/s: 22 px trails; half the rate predicts 11 px, which the trail detector finds too few of
     # and the point-source path would fit as pieces of the real ones (5.9 km off, measured)
     from starfusion.fix import measure_stars
@@ -169,6 +169,15 @@ def test_half_the_rate_of_short_trails_is_refused():
     assert "beyond the ends" in half.reason
     right = measure_stars(as_image(frame.image), CAMERA, CameraMotion(rate, 0.5), EXACT_STAMP)
     assert right.reason == "" and right.motion is not None
+    # twice the rate: the trails disagree, and the frame is not tried as still (its stars are smeared)
+    double = measure_stars(as_image(frame.image), CAMERA, CameraMotion(2.0 * rate, 0.5), EXACT_STAMP)
+    assert "smeared" in double.reason
+    from starfusion.detect import detect_stars
+    from starfusion.image_rate import smear_length_px
+
+    assert 15.0 < smear_length_px(frame.image, detect_stars(frame.image, saturation_adu=65535)) < 30.0  # 22 px trails
+    still = _render(0.0, axis, seed=11)
+    assert smear_length_px(still.image, detect_stars(still.image, saturation_adu=65535)) < 6.0
 
 
 def test_short_trails_refitted_along_their_bent_path():
