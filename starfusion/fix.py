@@ -548,9 +548,10 @@ def _fix_measured(loaded, t_utc_ns, camera, up, sigma_up_arcsec, height_m, solve
 # rate's error (shutter.rate_error_from_rows). Refused beyond the 99.9 % point of chi-square in 3 DOF,
 # with the motion's own sigma, 25 % of the rate and 0.1 deg/s added in quadrature: the check is for
 # gross errors (a flipped sign is off by 2 w: measured 1.7-2.1 w on 24 rendered frames at 1-10 deg/s,
-# which otherwise gave fixes up to 1.5 km off with NEES 9-11); the models' own imperfections reach
+# which otherwise gave fixes up to 1.5 km off with NEES up to 11); the models' own imperfections reach
 # 0.5-0.6 w in pull-ups (6 deg/s^2, the rate 0 to 3 deg/s within the exposure) and 0.15 deg/s about
-# the boresight on a hovering drone (0.016 px at the field's edge), measured.
+# the boresight on a hovering drone (0.016 px at the field's edge), measured. Not all flips are caught:
+# of tools/bench_smear.py's 140 frames, 4 flipped ones are fixed, 2 beyond 5 sigma (docs/benchmarks.md).
 _ROWS_CHI2_3DOF = 16.3
 _ROWS_RATE_FLOOR = 0.25
 _ROWS_RATE_FLOOR_RAD_S = math.radians(0.1)
