@@ -811,7 +811,7 @@ def _shape_fit(p: _Pixels, da, dn, flux, b, sigma, bg_var, inv_gain, iters: int 
 # A rate well under the true one predicts trails shorter than the real ones, and pieces of the real
 # trails fit as trails of the predicted length (the length fit sees no end within its window): given
 # half the rate, 1 of 140 frames was fixed 38 km off (NEES 7,000, measured). The light beyond each
-# predicted end tells: the median over the check stars (a fainter star's trail in one box does not
+# predicted end tells: the median over the check stars (a fainter star's trail beyond one star's end does not
 # refuse a frame) of the larger end's share of the light along the trail's middle, ~0 with the right
 # rate, ~1 with half of it.
 _BEYOND_MAX_SHARE = 0.5
