@@ -279,25 +279,12 @@ def smear_length_px(pixels: np.ndarray, stars, *, max_stars: int = 20) -> float:
     around each (``sqrt(24 |traceless|)``: a round PSF of any size gives 0, a line of length L gives
     L, a trail longer than the window at least ~20 px). NaN with fewer than 5 detections. A few
     milliseconds."""
-    img = np.asarray(pixels, dtype=np.float64)
+    from starfusion.fusion.measurements.star_trail import second_moments
+
     use = np.flatnonzero(~np.asarray(stars.saturated, bool))
     use = use[np.argsort(-np.asarray(stars.snr)[use])][:max_stars]
-    h, w = img.shape
-    r = _SMEAR_WINDOW_HALF_PX
-    yy, xx = np.mgrid[-r:r + 1, -r:r + 1].astype(np.float64)
-    out = []
-    for i in use:
-        x0, y0 = int(round(stars.x_px[i])), int(round(stars.y_px[i]))
-        if x0 - r < 0 or y0 - r < 0 or x0 + r >= w or y0 + r >= h:
-            continue
-        v = img[y0 - r:y0 + r + 1, x0 - r:x0 + r + 1] - stars.background_adu
-        v = np.where(v > _SMEAR_CLIP_SIGMA * stars.background_sigma_adu, v, 0.0)
-        f = v.sum()
-        if f <= 0:
-            continue
-        mx, my = (v * xx).sum() / f, (v * yy).sum() / f
-        dx, dy = xx - mx, yy - my
-        a = 0.5 * ((v * (dx * dx - dy * dy)).sum() / f)
-        b = (v * dx * dy).sum() / f
-        out.append(math.sqrt(24.0 * math.hypot(a, b)))
+    C, ok = second_moments(pixels, stars.x_px[use], stars.y_px[use], _SMEAR_WINDOW_HALF_PX, stars.background_adu,
+                           stars.background_sigma_adu, clip_sigma=_SMEAR_CLIP_SIGMA)
+    C = C[ok]
+    out = np.sqrt(24.0 * np.hypot(0.5 * (C[:, 0, 0] - C[:, 1, 1]), C[:, 0, 1]))
     return float(np.median(out)) if len(out) >= MIN_TRAILS else math.nan

@@ -758,6 +758,15 @@ def _fit(p: _Pixels, sigma, bg_var, inv_gain, iters: int, fit_sigma: bool = Fals
     return dict(da=da[:, 0], dn=dn[:, 0], flux=flux[:, 0], b=b[:, 0], sigma=sig[:, 0], cov=cov, chi2=chi2, r=r, m=m * flux)
 
 
+def _psf_sigma(img, bg, sat, camera, motion, xy, sigma0, bg_var, inv_gain) -> float:
+    """The PSF sigma fitted on the trails at xy (the brightest), from sigma0; sigma0 when none fits."""
+    paths = trail_nodes_px(camera, xy, motion)
+    fitted = [_fit(p, sigma0, bg_var, inv_gain, iters=8, fit_sigma=True)
+              for p in _gather(img, bg, sat, xy, paths, _BAND_SIGMAS * sigma0 + 1.5)]
+    sig = np.concatenate([f["sigma"][np.isfinite(f["sigma"]) & (f["chi2"] < 2 * MAX_TRAIL_CHI2)] for f in fitted] or [np.zeros(0)])
+    return float(np.clip(np.median(sig), 0.3, 20.0)) if len(sig) else float(sigma0)
+
+
 class MotionMismatch(StarfusionError):
     """The trails in the frame are not those the given rate predicts (a wrong or stale rate)."""
 
@@ -883,6 +892,17 @@ def _light_beyond_ends(img, bg, camera, motion, centres, sigma) -> tuple[float, 
     return float(np.median(shares)), float(np.median(sigmas)), len(shares)
 
 
+def _refuse_light_beyond_ends(img, bg, camera, motion, centres, sigma) -> None:
+    """Raise MotionMismatch when light goes on beyond the trails' predicted ends (``_light_beyond_ends``)."""
+    share, share_sigma, n_share = _light_beyond_ends(img, bg, camera, motion, centres, sigma)
+    if n_share >= 3 and share > _BEYOND_MAX_SHARE and share > 3.0 * share_sigma:
+        raise MotionMismatch(
+            f"the star trails go on beyond the ends the given rate ({np.degrees(np.linalg.norm(motion.rate_cam_rad_s)):.2f} deg/s) "
+            f"predicts ({100 * share:.0f} % of their light there, median of {n_share}): the rate is too low; pass the "
+            "camera's rate during this exposure (gyro, camera frame, inertial)"
+        )
+
+
 def _trail_shapes(img, bg, sat, camera, motion, centres, sigma, bg_var, inv_gain, reach):
     """Each trail's fitted length scale and turn about its middle, their 1-sigma, and which stars they
     are (rows of ``centres``)."""
@@ -905,13 +925,7 @@ def _check_motion(img, bg, sat, camera, motion, centres, sigma, bg_var, inv_gain
     if len(centres) < 3:
         raise MotionMismatch(f"only {len(centres)} star trail(s) found to check the given rate against (3 needed): "
                              "a longer exposure or a slower turn gives more")
-    share, share_sigma, n_share = _light_beyond_ends(img, bg, camera, motion, centres, sigma)
-    if n_share >= 3 and share > _BEYOND_MAX_SHARE and share > 3.0 * share_sigma:
-        raise MotionMismatch(
-            f"the star trails go on beyond the ends the given rate ({np.degrees(np.linalg.norm(motion.rate_cam_rad_s)):.2f} deg/s) "
-            f"predicts ({100 * share:.0f} % of their light there, median of {n_share}): the rate is too low; pass the "
-            "camera's rate during this exposure (gyro, camera frame, inertial)"
-        )
+    _refuse_light_beyond_ends(img, bg, camera, motion, centres, sigma)
     scale, s_sig, turn, t_sig, _ = _trail_shapes(img, bg, sat, camera, motion, centres, sigma, bg_var, inv_gain, reach)
     if len(scale) < 3:
         raise MotionMismatch(f"only {len(scale)} star trail(s) could be measured to check the given rate against "
@@ -942,13 +956,7 @@ def check_short_trails(pixels: np.ndarray, stars: StarList, camera: CameraModel,
     use = use[np.argsort(-np.asarray(stars.snr)[use])][:_CHECK_STARS]
     if len(use) < 3:
         return
-    share, share_sigma, n_share = _light_beyond_ends(img, bg, camera, motion, stars.xy_px[use], _DEFAULT_PSF_SIGMA_PX)
-    if n_share >= 3 and share > _BEYOND_MAX_SHARE and share > 3.0 * share_sigma:
-        raise MotionMismatch(
-            f"the stars' trails go on beyond the ends the given rate ({np.degrees(np.linalg.norm(motion.rate_cam_rad_s)):.2f} deg/s) "
-            f"predicts ({100 * share:.0f} % of their light there, median of {n_share}): the rate is too low; pass the "
-            "camera's rate during this exposure (gyro, camera frame, inertial)"
-        )
+    _refuse_light_beyond_ends(img, bg, camera, motion, stars.xy_px[use], _DEFAULT_PSF_SIGMA_PX)
 
 
 @dataclass(frozen=True)
@@ -979,11 +987,7 @@ def measure_trail_shapes(pixels: np.ndarray, camera: CameraModel, motion: Camera
     xy = np.asarray(xy_px, dtype=np.float64).reshape(-1, 2)
     bg_var = max(bg.median_sigma_adu, 1e-6) ** 2
     sat = None if saturation_adu is None else float(saturation_adu)
-    reach = _BAND_SIGMAS * _DEFAULT_PSF_SIGMA_PX + 1.5
-    paths = trail_nodes_px(camera, xy, motion)
-    fits = [_fit(p, _DEFAULT_PSF_SIGMA_PX, bg_var, 0.0, iters=8, fit_sigma=True) for p in _gather(img, bg, sat, xy, paths, reach)]
-    sig = np.concatenate([f["sigma"][np.isfinite(f["sigma"]) & (f["chi2"] < 2 * MAX_TRAIL_CHI2)] for f in fits] or [np.zeros(0)])
-    sigma = float(np.clip(np.median(sig), 0.3, 20.0)) if len(sig) else _DEFAULT_PSF_SIGMA_PX
+    sigma = _psf_sigma(img, bg, sat, camera, motion, xy, _DEFAULT_PSF_SIGMA_PX, bg_var, 0.0)
     reach = _BAND_SIGMAS * sigma + 1.5
     scale, s_sig, turn, t_sig, rows = _trail_shapes(img, bg, sat, camera, motion, xy, sigma, bg_var, 0.0, reach)
     ends = trail_nodes_px(camera, xy[rows], motion, n_nodes=3)
@@ -1040,12 +1044,8 @@ def detect_trails(
     sigma = sigma0
     if psf_sigma_px is None:
         # the PSF (and with it the band) from the brightest trails first
-        paths = trail_nodes_px(camera, xy[:10], motion)
-        fitted = [(_fit(p, sigma0, bg_var, inv_gain, iters=8, fit_sigma=True)) for p in _gather(img, bg, sat, xy[:10], paths, reach)]
-        sig_fit = np.concatenate([f["sigma"][np.isfinite(f["sigma"]) & (f["chi2"] < 2 * MAX_TRAIL_CHI2)] for f in fitted] or [np.zeros(0)])
-        if len(sig_fit):
-            sigma = float(np.clip(np.median(sig_fit), 0.3, 20.0))
-            reach = _BAND_SIGMAS * sigma + 1.5
+        sigma = _psf_sigma(img, bg, sat, camera, motion, xy[:10], sigma0, bg_var, inv_gain)
+        reach = _BAND_SIGMAS * sigma + 1.5
         finer = _binning(length, sigma, bg.step_px)
         if finer < binning:  # a PSF this sharp loses faint trails in bins this coarse: find them again
             binning = finer

@@ -63,10 +63,10 @@ def window_half_px(trail_px: float, psf_sigma_px: float = 1.5) -> int:
 
 
 def second_moments(pixels: np.ndarray, x_px, y_px, half: int, background_adu: float | None = None,
-                   background_sigma_adu: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   background_sigma_adu: float | None = None, clip_sigma: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
     """Second-moment tensor (n, 2, 2) of each star's background-subtracted window, and which were measured.
 
-    Pixels under 3 sigma of the background are left out: the wide window's noise would swamp the moments.
+    Pixels under clip_sigma of the background are left out: the wide window's noise would swamp the moments.
     """
     img = np.asarray(pixels, dtype=np.float64)
     bg = float(np.median(img)) if background_adu is None else float(background_adu)
@@ -80,7 +80,7 @@ def second_moments(pixels: np.ndarray, x_px, y_px, half: int, background_adu: fl
         if x0 - half < 0 or y0 - half < 0 or x0 + half >= img.shape[1] or y0 + half >= img.shape[0]:
             continue
         w = img[y0 - half:y0 + half + 1, x0 - half:x0 + half + 1] - bg
-        w = np.where(w > 3.0 * sigma_bg, w, 0.0)
+        w = np.where(w > clip_sigma * sigma_bg, w, 0.0)
         flux = w.sum()
         if flux <= 0:
             continue
