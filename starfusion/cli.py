@@ -514,8 +514,11 @@ def _add_simulate(sub) -> None:
     p.add_argument("--frame-jitter-s", type=float, default=0.001)
     p.add_argument("--deflection-arcsec", default="0,0", help="deflection of the vertical xi(north),eta(east)")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--turbulence", choices=("calm", "light", "moderate", "severe"), default="calm",
+                   help="Dryden turbulence (MIL-HDBK-1797) for the height and airspeed, and the vehicle's response "
+                        "(small_drone, fixed_wing)")
     p.add_argument("--turbulence-m-s2", type=float, default=0.0,
-                   help="RMS gust acceleration along, across and up, each (m/s^2; periods 2-30 s); 0 = calm air")
+                   help="instead: sinusoid gusts, RMS acceleration along, across and up, each (m/s^2; periods 2-30 s)")
     p.add_argument("--workers", type=int, default=2, help="frame-rendering processes")
     p.add_argument("--baro-rate-hz", type=float, default=10.0, help="barometer (/baro) rate; 0 = no barometer")
     p.add_argument("--baro-noise-pa", type=float, default=3.0, help="barometer white noise, 1-sigma per sample (Pa)")
@@ -547,7 +550,7 @@ def _cmd_simulate(args) -> int:
         exposure_s=args.exposure_s, binning=args.binning, readout_time_s=args.readout_ms / 1e3, frame_format=args.frame_format, cloud_gaps=tuple(gaps),
         clock_offset_s=args.clock_offset_s, frame_jitter_s=args.frame_jitter_s, deflection_xi_arcsec=xi,
         deflection_eta_arcsec=eta, seed=args.seed, workers=args.workers, turbulence_m_s2=args.turbulence_m_s2,
-        baro_rate_hz=args.baro_rate_hz, baro_noise_pa=args.baro_noise_pa,
+        turbulence=args.turbulence, baro_rate_hz=args.baro_rate_hz, baro_noise_pa=args.baro_noise_pa,
         baro_offset_sigma_m=args.baro_offset_sigma_m, baro_drift_m_per_h=args.baro_drift_m_per_h,
     )
     return _simulate_to(cfg, args.output)

@@ -278,12 +278,17 @@ def fix_from_plate(
     t0: float | None = None,
     motion: "CameraMotion | None" = None,
     trails: bool = False,
+    stars_at_rows: StarList | None = None,
+    solver: PlateSolver | None = None,
 ) -> ZenithFix:
     """The fix from a plate solution: apparent-place refit, zenith, reduction, covariance.
 
     motion: the camera's rotation during the exposure; its uncertainty (the mid-exposure attitude
     from trails measured by their ends, ``trails``, or from point sources) and the time stamp's
-    (the vertical turns by the rate times the stamp's error) enter the covariance.
+    (the vertical turns by the rate times the stamp's error) enter the covariance. stars_at_rows:
+    ``stars`` before a rolling shutter's rows were moved to the stamp with ``motion``; given, the
+    rate's sign is checked (the stars moved with the opposite rate must fit worse; with ``solver``
+    the frame is solved again with it where the refit alone cannot tell).
     """
     from starfusion.solvers.refit import RefitError, RefitOptions, fit_matched_stars
 
@@ -334,6 +339,19 @@ def fix_from_plate(
         rows = _rows_disagree(xy[inl], fit.residuals_px[inl], np.asarray(stars.cov_px2)[idx[inl]], fit.camera, motion)
         if rows:
             return _refused(rows, t_utc_ns, t0, **common)
+    if motion is not None and stars_at_rows is not None and camera.line_time_s > 0.0 and motion.source != "image":
+        # (a rate from the image has no sign of its own: _fix_with_image_rate compares both)
+        def resolve(other: StarList):
+            again = solver.solve(other, camera, t_utc_ns)
+            if not again.ok:
+                return None
+            dirs, start, _ = observed_directions(again, t_utc_ns, up, options.atmosphere)
+            return again.matched_star_index, dirs, again.camera, start
+
+        flip = _sign_looks_flipped(stars, stars_at_rows, idx, observed_cirs, plate, camera, motion, refit, fit,
+                                   resolve=None if solver is None else resolve)
+        if flip:
+            return _refused(flip, t_utc_ns, t0, **common)
 
     zen_cirs = cirs_R_cam @ up
     # covariance of the zenith direction: attitude (camera frame, right-multiplied) and the vertical
@@ -409,13 +427,16 @@ class MeasuredStars:
 
     trails: measured as trails (``smear.detect_trails``), else as point sources. motion: the motion
     used (None when there was none, or when the trails were not where it put them and the frame was
-    tried as still). reason: why the stars cannot give a fix ("" when they can).
+    tried as still). reason: why the stars cannot give a fix ("" when they can). stars_at_rows:
+    the same stars where their rows saw them, before they were moved to the stamp (None when they
+    were not moved: a global shutter, no motion, or ``at_stamp`` False).
     """
 
     stars: StarList
     trails: bool
     motion: "CameraMotion | None"
     reason: str
+    stars_at_rows: StarList | None = None
 
 
 def measure_stars(loaded: "LoadedImage", camera: CameraModel, motion: "CameraMotion | None",
@@ -469,9 +490,9 @@ def measure_stars(loaded: "LoadedImage", camera: CameraModel, motion: "CameraMot
     if not quality.usable:
         reason = quality.reason if trail_reason is None else f"{trail_reason}; as a still frame: {quality.reason}"
         return MeasuredStars(stars, trails, motion, reason)
-    if motion is not None and at_stamp:
+    if motion is not None and at_stamp and camera.line_time_s > 0.0:
         # each row saw the sky at its own time: every star to where it was at the stamp
-        stars = stars_at_stamp(stars, camera, motion)
+        return MeasuredStars(stars_at_stamp(stars, camera, motion), trails, motion, "", stars_at_rows=stars)
     return MeasuredStars(stars, trails, motion, "")
 
 
@@ -539,7 +560,7 @@ def _fix_measured(loaded, t_utc_ns, camera, up, sigma_up_arcsec, height_m, solve
     plate = solver.solve(stars, camera, t_utc_ns)
     fix = fix_from_plate(
         plate, stars, t_utc_ns, camera, up_cam=up, sigma_up_arcsec=sigma_up_arcsec, height_m=height_m, options=options, t0=t0,
-        motion=motion, trails=measured.trails,
+        motion=motion, trails=measured.trails, stars_at_rows=measured.stars_at_rows, solver=solver,
     )
     return replace(fix, stars=stars, **rate)
 
@@ -550,8 +571,8 @@ def _fix_measured(loaded, t_utc_ns, camera, up, sigma_up_arcsec, height_m, solve
 # gross errors (a flipped sign is off by 2 w: measured 1.7-2.1 w on 24 rendered frames at 1-10 deg/s,
 # which otherwise gave fixes up to 1.5 km off with NEES up to 11); the models' own imperfections reach
 # 0.5-0.6 w in pull-ups (6 deg/s^2, the rate 0 to 3 deg/s within the exposure) and 0.15 deg/s about
-# the boresight on a hovering drone (0.016 px at the field's edge), measured. Not all flips are caught:
-# of tools/bench_smear.py's 140 frames, 4 flipped ones are fixed, 2 beyond 5 sigma (docs/benchmarks.md).
+# the boresight on a hovering drone (0.016 px at the field's edge), measured. Not all flips are caught
+# by it (4 of tools/bench_smear.py's 140 were fixed, 2 beyond 5 sigma): _sign_looks_flipped follows.
 _ROWS_CHI2_3DOF = 16.3
 _ROWS_RATE_FLOOR = 0.25
 _ROWS_RATE_FLOOR_RAD_S = math.radians(0.1)
@@ -574,6 +595,86 @@ def _rows_disagree(xy_px, residual_px, cov_px2, camera: CameraModel, motion) -> 
     return (f"the rolling shutter's rows disagree with the camera rate ({', '.join(f'{v:+.3f}' for v in w)} deg/s): "
             f"they put it off by {', '.join(f'{v:+.3f}' for v in np.degrees(dw))} deg/s (chi-square {chi2:.0f}, 3 DOF); "
             "pass the rate during this exposure (gyro, camera frame, inertial; its sign as the camera turns)")
+
+
+def _sign_looks_flipped(stars, stars_at_rows, idx, observed_cirs, plate, camera, motion, refit, fit,
+                        resolve=None) -> str:
+    """Why the rate's sign looks flipped ("" when the sign given fits better, or the stars cannot tell).
+
+    The rows' check above sees a flipped sign only in part: the refit's clipping drops the stars the
+    shear moves most, and what is left looks like 1.1-1.2 w, not 2 w (measured on the bench's flips
+    fixed 3-5 km off). Refitting the same matches with the stars moved to the stamp with the
+    opposite rate asks directly: the fits' capped chi-squares (``_capped_chi2``) are compared. Where
+    the sign moves stars by pixels the matches themselves may follow the wrong sign: ``resolve``
+    (stars -> (matched rows, apparent directions, plate camera, attitude) or None) solves again."""
+    from starfusion.shutter import stars_at_stamp
+    from starfusion.solvers.refit import RefitError, fit_matched_stars
+
+    other = stars_at_stamp(stars_at_rows, camera, flipped_motion(motion))
+    cov_other = other.position_cov_px2()
+    given = _capped_chi2(fit.residuals_px, stars.position_cov_px2()[idx])
+
+    def refit_other(rows, dirs, plate_camera, start):
+        sig = (other.sigma_px if other.cov_px2 is None else other.cov_px2)[rows]
+        try:
+            alt = fit_matched_stars(other.xy_px[rows], sig, dirs, plate_camera, start, options=refit)
+        except RefitError:
+            return None
+        return _capped_chi2(alt.residuals_px, cov_other[rows])
+
+    flipped = refit_other(idx, observed_cirs, plate.camera, fit.ref_R_cam)
+    if flipped is None:
+        return ""
+    gain = float(given.sum() - flipped.sum())
+    if gain > _FLIP_CHI2:
+        return _flip_reason(gain, len(idx), "refitted on the same matches")
+    shift_px = float(np.max(np.linalg.norm(other.xy_px[idx] - stars.xy_px[idx], axis=1)))
+    if shift_px <= _FLIP_RESOLVE_SHIFT_PX or gain <= -_FLIP_RESOLVE_CHI2 or resolve is None:
+        return ""
+    solved = resolve(other)
+    again = None if solved is None else refit_other(*solved)
+    if again is None:
+        return ""
+    # other matches: over the stars either solve matched, one left out counts as the cap
+    union = np.union1d(idx, solved[0])
+    mine, theirs = np.full(len(stars), _FLIP_CAP), np.full(len(stars), _FLIP_CAP)
+    mine[idx], theirs[solved[0]] = given, again
+    gain = float(mine[union].sum() - theirs[union].sum())
+    if gain > _FLIP_CHI2:
+        return _flip_reason(gain, len(union), f"solved again: {len(solved[0])} stars matched against {len(idx)}")
+    return ""
+
+
+def _flip_reason(gain: float, n: int, how: str) -> str:
+    return (f"the rate looks flipped: the stars moved to the stamp with the opposite sign fit better (capped "
+            f"chi-square {gain:.0f} lower over {n} stars, {how}); pass the rate during this exposure as the camera "
+            "turns (gyro axes in the camera frame, inertial)")
+
+
+def _capped_chi2(residual_px: np.ndarray, cov_px2: np.ndarray) -> np.ndarray:
+    """Each star's r^T C^-1 r, capped at ``_FLIP_CAP``: a false match (every fit carries a few) counts
+    the same under either sign, and the shear's small shifts of many stars add up."""
+    q = np.einsum("ni,nij,nj->n", residual_px, np.linalg.inv(cov_px2), residual_px)
+    return np.minimum(q, _FLIP_CAP)
+
+
+# A flipped sign's shear moves each star by little (at 0.1 deg/s, 2x2 binned: a tenth of a pixel at
+# the field's edge) but the same way over the field: summed over the stars, the two signs' fits
+# differ by 75-360 in chi-square at 0.1-0.5 deg/s, measured (docs/experiments/wrong-rates-and-image-rate.md);
+# a false match counts 16 either way. Refused when the opposite sign fits better by more than 16.
+_FLIP_CAP = 16.0
+_FLIP_CHI2 = 16.0
+# Solved again with the opposite sign when it moves a star by over a pixel (the matches can follow
+# the sign) and its refit on the same matches is not clearly worse.
+_FLIP_RESOLVE_SHIFT_PX = 1.0
+_FLIP_RESOLVE_CHI2 = 50.0
+
+
+def flipped_motion(motion: "CameraMotion") -> "CameraMotion":
+    """The same motion with the rate's sign flipped (a gyro mounted or configured the wrong way round)."""
+    neg = (lambda a: None if a is None else -np.asarray(a))
+    return replace(motion, rate_cam_rad_s=-np.asarray(motion.rate_cam_rad_s), path_cam_rad=neg(motion.path_cam_rad),
+                   smooth_path_cam_rad=neg(motion.smooth_path_cam_rad))
 
 
 # With a rolling shutter the two signs of an image's rate move the rows' stars opposite ways; the plate

@@ -831,7 +831,7 @@ def _light_beyond_ends(img, bg, camera, motion, centres, sigma) -> tuple[float, 
     and the number of stars it was measured on. Beyond an end: where the trail would be were the
     rotation twice the predicted one (each point of the end's outer half of the path twice as far
     from the middle), leaving out what lies within the PSF's reach of the predicted trail itself (a
-    path that folds back at a rate reversal); the share is the mean signal there over the mean along
+    path that folds back at a rate reversal); the share is the median signal there over the median along
     the middle half of the predicted trail, on three lines 0.8 PSF sigma apart."""
     from scipy.ndimage import map_coordinates
 
@@ -860,7 +860,9 @@ def _light_beyond_ends(img, bg, camera, motion, centres, sigma) -> tuple[float, 
         v = v[np.isfinite(v)]
         # independent pixels: ~1.5 per px of the line's length (the 3 lines span ~2 px across)
         arc = float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)))
-        return (float(np.mean(v)), noise / math.sqrt(max(1.5 * arc, 1.0))) if len(v) >= 12 else None
+        # the median, not the mean: a neighbour's trail in line with this one covers part of the
+        # stretch (two refusals of the right rate at 7.5-8.6 deg/s, 2x2 binned, were that)
+        return (float(np.median(v)), 1.25 * noise / math.sqrt(max(1.5 * arc, 1.0))) if len(v) >= 12 else None
 
     shares, sigmas = [], []
     for path in nodes:

@@ -168,6 +168,26 @@ def test_a_flipped_rate_is_refused_by_the_rows(turning):
     assert not flipped.ok
 
 
+def test_a_flipped_rate_is_refused_by_the_refit_with_the_other_sign(turning, monkeypatch):
+    # the rows' check and the residual limit see a flip only in part (the refit's clipping drops the
+    # most sheared stars): without either, the same matches refitted with the stars moved the other
+    # way refuse the flip
+    import starfusion.fix as fix_module
+
+    frame, motion = turning
+    monkeypatch.setattr(fix_module, "_rows_disagree", lambda *a, **k: "")
+    lenient = replace(EXACT_STAMP, max_rmse_arcsec=1e4)
+    flipped = zenith_fix(frame.image, T_NS, CAMERA, up_cam=frame.up_cam, motion=fix_module.flipped_motion(motion),
+                         options=lenient)
+    assert not flipped.ok and "rate looks flipped" in flipped.reason, flipped.reason
+    assert zenith_fix(frame.image, T_NS, CAMERA, up_cam=frame.up_cam, motion=motion, options=lenient).ok
+    # the flipped motion turns the path round too (a gyro mounted the wrong way round)
+    path = np.linspace(-1.0, 1.0, 5)[:, None] * motion.rate_cam_rad_s * 0.25
+    m = CameraMotion(motion.rate_cam_rad_s, 0.5, path_cam_rad=path)
+    f = fix_module.flipped_motion(m)
+    assert np.allclose(f.rate_cam_rad_s, -m.rate_cam_rad_s) and np.allclose(f.path_cam_rad, -path)
+
+
 def test_calibrate_fits_the_line_time_from_turning_frames(tmp_path, capsys):
     from starfusion.calibrate import CalibrationFrame, calibrate_camera
     from starfusion.fix import default_solver

@@ -18,8 +18,8 @@ rate: the point-source detector). A fix is "false" when its north/east error is 
 
 Also printed: the fix time per 6 MP frame at 5 deg/s on one core beside a
 still frame's in the same run (target 150 ms); frames given a wrong rate (sign
-flipped, 2x, half, axis 20 deg off); and the exposure time against the rate
-(0.1, 0.25, 0.5 s at 1, 3, 10 deg/s, binned). Targets (binned): >= 95 % solved
+flipped, 2x, half, axis 20 deg off; at 0.5 deg/s and faster, and slower); and
+the exposure time against the rate (0.1, 0.25, 0.5 s at 1, 3, 10 deg/s, binned). Targets (binned): >= 95 % solved
 up to 5 deg/s, >= 80 % in 5-10 deg/s. ``--quick``: 3 frames per bin.
 ``--flight``: also a simulated fixed-wing flight in gusts (turns at standard
 rate and steeper, 2x2 binned, tactical IMU, ``--flight-duration-s``), every
@@ -277,9 +277,11 @@ def main() -> None:
           f"(target <= {TIME_TARGET_MS:.0f} ms); a still frame, point-source detector, same run: {still_ms:.0f} ms "
           f"(ratio {statistics.median(times) / still_ms:.2f})")
     print("== wrong rate given (binned and full resolution, every rate bin): refused or within the covariance, never confidently wrong")
-    for hint in ("given", "sign flipped", "2x", "half", "axis 20 deg off"):
-        rows = [r for r in results if r["case"].group == "rate" and r["case"].rate_deg_s >= 0.5]
-        print(f"   {hint:16s} {summarise(rows, hint)}")
+    for slow in (False, True):
+        rows = [r for r in results if r["case"].group == "rate" and (r["case"].rate_deg_s < 0.5) == slow]
+        print(f"  -- {'under 0.5 deg/s (a flip shifts stars by a tenth of a pixel)' if slow else '0.5 deg/s and faster'}")
+        for hint in ("given", "sign flipped", "2x", "half", "axis 20 deg off"):
+            print(f"   {hint:16s} {summarise(rows, hint)}")
     print("== exposure time against the rate (2x2 binned, rate given)")
     for exposure in EXPOSURES_S:
         for rate in EXPOSURE_RATES_DEG_S:

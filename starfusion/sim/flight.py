@@ -16,16 +16,21 @@ The result is a smooth function of time that can be sampled at any rate:
 
 Frames: body axes are FRD (x forward, y right, z down); ``a_R_b`` maps frame
 b to frame a (docs/conventions.md). Positions are WGS84 geodetic (ellipsoid
-normal); sea level is the ellipsoid (no geoid). No wind: airspeed and ground
-velocity coincide.
+normal); sea level is the ellipsoid (no geoid). No steady wind; Dryden
+turbulence (``turbulence=``, ``sim.turbulence``) moves the air about zero and the
+vehicle with it (``wind_ned_m_s``).
 
 Attitude physics: the fixed-wing flies coordinated (no sideslip, no side
 force): the body y axis is normal to both velocity and specific force, so the
 bank angle is the one of the lift vector, with the nose an angle of attack
-(proportional to the load factor) above the velocity. The multirotor points
-its thrust (specific force minus linear drag) along body -z and yaws to its
-course. The ship keeps its heading and sways about it; its accelerometers see
-the side forces that implies.
+(proportional to the load factor) above the velocity; in Dryden turbulence the
+bank and the load factor are those of the plan and the autopilot's holds (a
+gust's side force is sideslip, its lift the air's change of the angle of
+attack). The multirotor points its thrust (specific force minus linear drag of
+the air-relative velocity) along body -z and yaws to its course; its response
+to gusts is taken in axes fixed at its start heading (it may hover). The ship
+keeps its heading and sways about it; its accelerometers see the side forces
+that implies.
 
 Time: ``t_s`` counts seconds since the flight start; ``t0_utc_ns`` (integer ns
 of POSIX UTC) is the start, so ``t_utc_ns = t0_utc_ns + round(t_s * NS_PER_S)``.
@@ -390,6 +395,13 @@ class Trajectory:
     _acceleration: BSpline = field(repr=False)
     _euler: BSpline = field(repr=False)
     _euler_rate: BSpline = field(repr=False)
+    _wind: BSpline | None = field(default=None, repr=False)
+
+    def wind_ned_m_s(self, t_s) -> np.ndarray:
+        """The air's velocity (N, 3) in NED, m/s, at times ``t_s`` (zero in calm air and with the
+        sinusoid gusts of ``turbulence_m_s2``, which move the vehicle, not the air)."""
+        t = np.clip(np.atleast_1d(np.asarray(t_s, dtype=np.float64)), 0.0, self.duration_s)
+        return np.zeros((len(t), 3)) if self._wind is None else self._wind(t)
 
     def sample(self, t_s) -> TruthSamples:
         """Truth at times ``t_s`` (seconds since the start, 1-D array or scalar)."""
@@ -519,6 +531,7 @@ def _build(
     seed,
     euler_override=None,
     turbulence_m_s2: float = 0.0,
+    turbulence: str = "calm",
 ) -> Trajectory:
     dt = _KNOT_S[profile]
     n = int(math.ceil(duration_s / dt)) + 6  # a few knots past the end keep the spline ends away
@@ -538,6 +551,34 @@ def _build(
         # a lateral acceleration a turns the course at a / v
         heading = heading + _integrated(t, across, 1) / np.maximum(speed, 1.0)
         height = height + _integrated(t, up, 2)
+    wind_n = np.zeros((n, 3))
+    steered_n = steered_lateral_n = np.zeros((n, 3))
+    r_calm = d_n = None
+    if turbulence != "calm":
+        # Dryden gusts and the vehicle's response (sim.turbulence), a random stream of their own
+        from starfusion.sim import turbulence as turb
+
+        kind = "multirotor" if plan.attitude == "multirotor" else "fixed_wing"
+        t_rng = np.random.default_rng([int(seed), PROFILES.index(profile) if profile in PROFILES else 9, 102])
+        gusts = turb.dryden_gusts(dt, speed, turb.dryden_parameters(height - height0_m, turbulence), t_rng)
+        resp = turb.gust_response(kind, dt, speed, height, gusts, plan.params.get("drag_per_s", 0.15))
+        course = heading if kind == "fixed_wing" else np.full(n, heading[0])  # a hovering drone has no course
+        axes = np.stack((np.stack((np.cos(course), np.sin(course), np.zeros(n)), -1),
+                         np.stack((-np.sin(course), np.cos(course), np.zeros(n)), -1),
+                         np.tile([0.0, 0.0, -1.0], (n, 1))), axis=-1)  # columns: along, across, up in NED
+        wind_n = np.einsum("kij,kj->ki", axes, resp.air_velocity_m_s)
+        steered_n = np.einsum("kij,kj->ki", axes, resp.steered_m_s2)
+        steered_lateral_n = axes[:, :, 1] * resp.steered_m_s2[:, 1:2]
+        if kind == "fixed_wing":
+            # along the track a change of ground speed, across one of course, up one of height: the path
+            # stays a flown one through the turns (an offset from the planned point would swing round)
+            lat_c, lon_c = _integrate_geodetic(t, speed, heading, height, math.radians(lat0_deg), math.radians(lon0_deg))
+            r_calm = earth.ecef_from_geodetic(np.degrees(lat_c), np.degrees(lon_c), height)
+            speed = speed + resp.velocity_m_s[:, 0]
+            heading = heading + resp.velocity_m_s[:, 1] / np.maximum(speed, 1.0)
+            height = height + resp.displacement_m[:, 2]
+        else:
+            d_n = np.einsum("kij,kj->ki", axes, resp.displacement_m)
     if np.any(speed < -1e-9):
         raise InputError(f"profile {profile!r} planned a negative speed (internal error); try another seed")
     lat, lon = _integrate_geodetic(t, speed, heading, height, math.radians(lat0_deg), math.radians(lon0_deg))
@@ -547,6 +588,8 @@ def _build(
             "attitude representation degenerates: start further from the pole or fly for less time"
         )
     r = earth.ecef_from_geodetic(np.degrees(lat), np.degrees(lon), height)
+    if d_n is not None:
+        r = r + np.einsum("kij,kj->ki", earth.ecef_R_ned(np.degrees(lat), np.degrees(lon)), d_n)
     origin = r[0].copy()
     pos_spline = make_interp_spline(t, r - origin, k=5)
     vel_spline = pos_spline.derivative(1)
@@ -568,13 +611,23 @@ def _build(
         f_n = np.einsum("kji,kj->ki", c_en, f_e)
         v_n = np.einsum("kji,kj->ki", c_en, v_k)
         if plan.attitude == "fixed_wing":
-            y = _unit(np.cross(v_n, f_n))
+            # banked for the plan's turns and the track hold; a side gust's push is sideslip, not a
+            # bank, and a gust's lift the air's change of the angle of attack, not the body's: the
+            # angle of attack is the one the plan and the holds set
+            bank, load = f_n, f_n
+            if r_calm is not None:
+                calm = make_interp_spline(t, r_calm - origin, k=5)
+                f_calm_e = (calm.derivative(2)(t) + 2.0 * np.cross(earth.EARTH_RATE_ECEF_RAD_S, calm.derivative(1)(t))
+                            - earth.normal_gravity_ecef_m_s2(r_calm))
+                f_calm = np.einsum("kji,kj->ki", c_en, f_calm_e)
+                bank, load = f_calm + steered_lateral_n, f_calm + steered_n
+            y = _unit(np.cross(v_n, bank))
             x0 = _unit(v_n)
             z0 = np.cross(x0, y)
-            alpha = plan.params["alpha_1g_rad"] * np.linalg.norm(f_n, axis=-1) / _G
+            alpha = plan.params["alpha_1g_rad"] * np.linalg.norm(load, axis=-1) / _G
             x = np.cos(alpha)[:, None] * x0 - np.sin(alpha)[:, None] * z0
         else:  # multirotor: thrust = specific force minus (linear) drag, along body -z
-            thrust = f_n + plan.params["drag_per_s"] * v_n
+            thrust = f_n + plan.params["drag_per_s"] * (v_n - wind_n)  # drag of the air-relative velocity
             z_ax = -_unit(thrust)
             fwd = np.stack((np.cos(heading), np.sin(heading), np.zeros_like(heading)), axis=-1)
             x = _unit(fwd - np.sum(fwd * z_ax, axis=-1, keepdims=True) * z_ax)
@@ -601,6 +654,7 @@ def _build(
         _acceleration=acc_spline,
         _euler=euler_spline,
         _euler_rate=euler_spline.derivative(1),
+        _wind=make_interp_spline(t, wind_n, k=3) if turbulence != "calm" else None,
     )
 
 
@@ -615,6 +669,7 @@ def make_trajectory(
     t0_utc_ns: int,
     start_height_m: float = 0.0,
     turbulence_m_s2: float = 0.0,
+    turbulence: str = "calm",
 ) -> Trajectory:
     """A seeded flight of ``duration_s`` seconds for one of ``PROFILES``.
 
@@ -633,6 +688,9 @@ def make_trajectory(
     (integer ns of POSIX UTC). Same arguments, same flight.
     turbulence_m_s2: RMS gust acceleration along the track, across it and vertically, each
     (periods 2-30 s; 0 = calm air). The calm flight's plan is kept: only the gusts are added.
+    turbulence: "calm", or Dryden turbulence "light", "moderate" or "severe" for the drone and the
+    fixed wing (``sim.turbulence``: gusts for the height above the start and the airspeed, and the
+    vehicle's response to them); the calm flight's plan is kept. Not with ``turbulence_m_s2``.
     """
     if profile not in _PLANNERS:
         raise InputError(f"profile {profile!r} is unknown: pass one of {', '.join(PROFILES)}")
@@ -645,8 +703,11 @@ def make_trajectory(
     seed = _check_seed(seed)
     t0 = _check_t0(t0_utc_ns)
     turb = _check_number("turbulence_m_s2", turbulence_m_s2, 0.0, 5.0, " (RMS gust acceleration, m/s^2; 0 = calm)")
+    from starfusion.sim.turbulence import check_turbulence
+
+    check_turbulence(profile, turbulence, turb)
     plan = _PLANNERS[profile](np.random.default_rng([seed, PROFILES.index(profile)]), duration)
-    return _build(profile, plan, duration, lat, lon, h0, heading, t0, seed, turbulence_m_s2=turb)
+    return _build(profile, plan, duration, lat, lon, h0, heading, t0, seed, turbulence_m_s2=turb, turbulence=turbulence)
 
 
 def make_stationary(

@@ -69,6 +69,7 @@ class SimulationConfig:
     frame_jitter_s: float = 0.001
     cloud_gaps: tuple[tuple[float, float], ...] = ()
     turbulence_m_s2: float = 0.0  # RMS gust acceleration per axis (flight.make_trajectory); 0 = calm air
+    turbulence: str = "calm"  # or Dryden "light" / "moderate" / "severe" (sim.turbulence; not for the ship)
     deflection_xi_arcsec: float = 0.0
     deflection_eta_arcsec: float = 0.0
     binning: int = 1
@@ -100,6 +101,9 @@ class SimulationConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise InputError(f"{name}={v}: pass a finite number >= 0")
+        from starfusion.sim.turbulence import check_turbulence
+
+        check_turbulence(self.profile, self.turbulence, self.turbulence_m_s2)  # here too: refused before any output
         if self.binning not in BINNINGS:
             raise InputError(f"binning={self.binning}: pass one of {', '.join(map(str, BINNINGS))}")
         for start, dur in self.cloud_gaps:
@@ -304,7 +308,7 @@ def simulate_flight(config: SimulationConfig, path: str | os.PathLike, *, progre
     gravity = earth.GravityModel(cfg.deflection_xi_arcsec, cfg.deflection_eta_arcsec)
     traj = make_trajectory(cfg.profile, cfg.duration_s, cfg.start_latitude_deg, cfg.start_longitude_deg,
                            cfg.start_heading_deg, cfg.seed, t0_utc_ns=cfg.start_utc_ns, start_height_m=cfg.start_height_m,
-                           turbulence_m_s2=cfg.turbulence_m_s2)
+                           turbulence_m_s2=cfg.turbulence_m_s2, turbulence=cfg.turbulence)
     imu = synthesize_imu(traj, cfg.imu_rate_hz, cfg.imu_grade, np.random.default_rng(ss_imu), gravity=gravity)
     mount = camera_mount(np.random.default_rng(ss_mount), cfg.camera_misalignment_deg)
     camera, sensor = camera_for(cfg.binning, cfg.readout_time_s)
