@@ -78,10 +78,37 @@ def test_fix_jacobian_matches_the_geometry_of_bias_mount_and_coriolis():
     assert fm.sigma_h == pytest.approx(scale * 4e-4 / math.sqrt(0.5), rel=0.01)
 
 
-def test_raw_fix_sigma_is_the_turn_on_bias_and_the_mount_tilt():
-    # 1 mg and 0.1 deg: 6.2 km and 11.1 km in quadrature
-    s = raw_fix_sigma_m(1e-3 * G, 0.1)
-    assert s == pytest.approx(math.hypot(6_371_000.0 * 1e-3, 6_371_000.0 * math.radians(0.1)), rel=1e-9)
+@pytest.mark.parametrize("rate_deg_s", [0.0, 0.3])
+def test_raw_fix_sigma_matches_the_scatter_of_fixes_over_the_start_priors(rate_deg_s):
+    """The start's raw fix (zero velocity, bias and mount) is off by what those priors allow: sampled
+    velocity (0 +- 100 m/s), bias (1 mg) and mount (0.1 deg), the fixes' scatter per horizontal axis is
+    the sigma. Still, that is the bias and the mount (6.2 and 11.1 km) with Coriolis; in a yaw of
+    0.3 deg/s the unknown velocity's turn term w x v adds ~340 km (linear there: 3 deg of tilt)."""
+    lat, lon = 47.3, 8.5
+    R, cam, body_R_cam = _level_camera_at(lat, lon)
+    p = earth.ecef_from_geodetic(lat, lon, 1000.0)
+    f = -R.T @ earth.normal_gravity_ecef_m_s2(p)
+    w = R.T @ earth.EARTH_RATE_ECEF_RAD_S + np.radians([0.0, 0.0, rate_deg_s])  # a yaw rate
+    sv, sb, sm = 100.0, 1e-3 * G, math.radians(0.1)
+    prior = np.zeros((18, 18))
+    prior[6:9, 6:9], prior[9:12, 9:12], prior[15:18, 15:18] = sv**2 * np.eye(3), sb**2 * np.eye(3), sm**2 * np.eye(3)
+    fm = linearise_fix(cam, np.eye(3) * 1e-12, 0.5, f, w, R, p, np.zeros(3), np.zeros(6), np.eye(3),
+                       body_R_cam, gyro_noise_rad_s_rt_hz=1e-5, accel_noise_m_s2_rt_hz=4e-4, vehicle_accel_var=0.0)
+    s = raw_fix_sigma_m(fm, R, prior)
+    rng = np.random.default_rng(7)
+    p0, _, _ = fix_point(cam, f, w, R, np.zeros(3), np.zeros(6), np.zeros(3), 1000.0, body_R_cam)
+    E = earth.ecef_R_enu(lat, lon)[:, :2]
+    off = []
+    for _ in range(400):  # the truth drawn from the priors: the raw fix's offset from the fix that knows it
+        v, b, m = rng.normal(0, sv, 3), np.r_[rng.normal(0, sb, 3), 0.0, 0.0, 0.0], rng.normal(0, sm, 3)
+        off.append(E.T @ (fix_point(cam, f, w, R, v, b, m, 1000.0, body_R_cam)[0] - p0))
+    scatter = float(np.sqrt(np.mean(np.square(off))))
+    assert s == pytest.approx(scatter, rel=0.1)
+    still = math.hypot(6_371_000.0 * 1e-3, 6_371_000.0 * math.radians(0.1))
+    if rate_deg_s == 0.0:
+        assert still < s < 1.2 * still  # Coriolis x 100 m/s adds a little
+    else:
+        assert s > 20 * still
 
 
 def test_rate_velocity_variance_matches_monte_carlo():

@@ -44,7 +44,7 @@ from starfusion.fusion.graph import KeyframeGraph
 from starfusion.fusion.imu_model import ImuModel
 from starfusion.fusion.measurements.speed_change import OnlineSpeedChange
 from starfusion.fusion.measurements.zenith_fix import (STATE_COV_GYRO_BIAS, FixMeasurement, fix_point,
-                                                        predicted_fix_sigma_h, raw_fix_sigma_m)
+                                                        linearise_fix, predicted_fix_sigma_h, raw_fix_sigma_m)
 from starfusion.fusion.preintegration import predict_state
 from starfusion.fusion.types import FrameObservation, FusionWarning, KeyframeState, KnownState
 from starfusion.fusion.variance import VarianceComponent, estimate_variance_component
@@ -136,14 +136,14 @@ class OnlineEstimator:
         p, g_mag, _ = fix_point(obs.ecef_R_cam, m[0], m[1], R, np.zeros(3), np.zeros(6), np.zeros(3), h0, self.R_bc0)
         if g_mag < 1.0:
             return False
-        # The raw fix is off by the turn-on bias and the mount error (1 mg ~ 6 km, 0.1 deg ~ 11 km).
-        s = raw_fix_sigma_m(self.imu.noise.accel_turn_on_sigma_m_s2, self.cfg.mount_sigma_deg) \
-            if self.cfg.initial_position_sigma_m is None else self.cfg.initial_position_sigma_m
         v0, sv = np.zeros(3), self.cfg.initial_velocity_sigma_m_s
+        s = self.cfg.initial_position_sigma_m
         if known is not None:
             p, s = np.asarray(known.position_ecef_m, dtype=np.float64), known.position_sigma_m
             v0, sv = np.asarray(known.velocity_ecef_m_s, dtype=np.float64), known.velocity_sigma_m_s
         pose = gtsam.Pose3(gtsam.Rot3(R), p)
+        if s is None:  # the raw fix is off by what it could not take out: bias, mount, velocity (the turn term)
+            s = self._raw_fix_sigma_m(obs, m, pose, v0, sv)
         graph, values, stamps, joint_cov = start_priors(t_ns, pose, v0, s, sv, self.imu.noise, self.cfg)
         self.graph.add_all(graph)  # the priors belong to the batch problem too
         self._last_sigma_h = s
@@ -161,6 +161,17 @@ class OnlineEstimator:
         self._last_state_cov = self._state_cov(0)
         self._record(0, frame_used=True)
         return True
+
+    def _raw_fix_sigma_m(self, obs: FrameObservation, m, pose: gtsam.Pose3, v0: np.ndarray, sv: float) -> float:
+        """Per horizontal axis, the raw first fix's error from the start's own priors (``raw_fix_sigma_m``)."""
+        R, p = pose.rotation().matrix(), np.asarray(pose.translation())
+        fm = linearise_fix(obs.ecef_R_cam, obs.attitude_cov_cam_rad2, obs.exposure_s, m[0], m[1], R, p, v0,
+                           np.zeros(6), np.eye(3), self.R_bc0, gyro_noise_rad_s_rt_hz=self.imu.noise.gyro_noise_rad_s_rt_hz,
+                           accel_noise_m_s2_rt_hz=self.imu.noise.accel_noise_m_s2_rt_hz,
+                           vehicle_accel_var=self.fixes.vehicle_accel_var)
+        assert fm is not None  # free fall was refused before
+        prior_cov = start_priors(obs.t_ns, pose, v0, 1.0, sv, self.imu.noise, self.cfg)[3]
+        return raw_fix_sigma_m(fm, R, prior_cov)
 
     # -- each later keyframe -------------------------------------------------------------
 

@@ -140,11 +140,19 @@ def predicted_fix_sigma_h(fm: FixMeasurement, ecef_R_body: np.ndarray, state_cov
     return math.sqrt(max(float(np.trace(H @ state_cov @ H.T)), 0.0))
 
 
-def raw_fix_sigma_m(accel_turn_on_sigma_m_s2: float, mount_sigma_deg: float) -> float:
-    """Per horizontal axis, the error of a fix with the raw accelerometer's vertical: its turn-on bias
-    (with scale factor and misalignment at 1 g) and the camera mount's tilt, both unknown at the start."""
-    g = earth.STANDARD_GRAVITY_M_S2
-    return EARTH_RADIUS_M / g * math.hypot(accel_turn_on_sigma_m_s2, g * math.radians(mount_sigma_deg))
+def raw_fix_sigma_m(fm: FixMeasurement, ecef_R_body: np.ndarray, prior_cov: np.ndarray) -> float:
+    """Per horizontal axis, the error of the first frame's fix built at zero velocity, bias and mount (the
+    start's position): its white part, and the velocity, bias and mount priors (``prior_cov``, the
+    start's joint covariance; its position block is ignored) through its Jacobian.
+
+    The bias and mount alone were its sigma once (1 mg ~ 6 km, 0.1 deg ~ 11 km): a turn or a gust's
+    wobble at the first frame puts the unknown velocity into it too (the turn term w x v; 1 deg/s x
+    60 m/s is ~700 km), and a start in light turbulence was held 385 km off at 15 km (chi^2 790).
+    """
+    cov = np.array(prior_cov, dtype=np.float64)
+    cov[STATE_COV_POSITION, :] = 0.0
+    cov[:, STATE_COV_POSITION] = 0.0
+    return math.hypot(fm.sigma_h, predicted_fix_sigma_h(fm, ecef_R_body, cov) / math.sqrt(2.0))
 
 
 def linearise_fix(ecef_R_cam: np.ndarray, attitude_cov_cam_rad2: np.ndarray, exposure_s: float,
