@@ -236,3 +236,34 @@ def test_config_validation_and_auto_resolution():
     assert FusionConfig().initial_position_sigma_m is None  # the first fix's own error
     meta = FusionConfig().as_metadata()
     assert meta["config.imu_grade"] == "tactical" and meta["config.ablations.use_fixes"] == "True"
+
+
+def test_start_prior_allows_for_the_earth_curving_away_under_a_wide_position_sigma():
+    """The start's position prior is flat in the tangent plane: a truth 400 km along the ground at the
+    same height lies 12.7 km below that plane. With 1000 km of horizontal sigma the prior must not call
+    that a 60-sigma height error (it held light-air starts 20 km off, NEES 400); with 15 km it stays
+    at its 200 m (the barometer's start)."""
+    import gtsam
+
+    from starfusion.fusion.factors.start import start_priors
+    from starfusion.fusion.preintegration import ImuNoise
+
+    lat, lon, h = 47.3, 8.5, 1000.0
+    R, _, _ = _level_camera_at(lat, lon)
+    pose = gtsam.Pose3(gtsam.Rot3(R), earth.ecef_from_geodetic(lat, lon, h))
+    truth = gtsam.Pose3(gtsam.Rot3(R), earth.ecef_from_geodetic(lat + math.degrees(400e3 / 6_371_000.0), lon, h))
+    noise = ImuNoise.from_grade("tactical")
+    wide = start_priors(0, pose, np.zeros(3), 1_000_000.0, 100.0, noise, FusionConfig())[0].at(0)
+    assert 2.0 * wide.error(_values(truth)) < 1.0
+    narrow = start_priors(0, pose, np.zeros(3), 15_000.0, 100.0, noise, FusionConfig())[0].at(0)
+    up_600m = gtsam.Pose3(gtsam.Rot3(R), earth.ecef_from_geodetic(lat, lon, h + 600.0))
+    assert 2.0 * narrow.error(_values(up_600m)) == pytest.approx((600.0 / 200.0) ** 2, rel=0.05)
+
+
+def _values(pose):
+    import gtsam
+    from gtsam.symbol_shorthand import X
+
+    v = gtsam.Values()
+    v.insert(X(0), pose)
+    return v

@@ -10,7 +10,7 @@ import scipy.linalg
 from gtsam.symbol_shorthand import B, C, M, V, X, Z
 
 from starfusion import earth
-from starfusion.fusion.config import START_ATTITUDE_SIGMA_DEG, START_HEIGHT_SIGMA_M, FusionConfig
+from starfusion.fusion.config import EARTH_RADIUS_M, START_ATTITUDE_SIGMA_DEG, START_HEIGHT_SIGMA_M, FusionConfig
 from starfusion.fusion.factors.bias import gauss_markov_pull, is_gauss_markov, turn_on_prior, turn_on_sigmas
 from starfusion.fusion.preintegration import ImuNoise
 
@@ -20,8 +20,8 @@ def start_priors(t_ns: int, pose: gtsam.Pose3, v0: np.ndarray, position_sigma_m:
     """(graph of priors, initial values, key stamps, the priors' joint covariance of pose, velocity, bias, mount).
 
     Attitude: the plate's, to START_ATTITUDE_SIGMA_DEG (the mount is not known yet).
-    Position: position_sigma_m horizontally, START_HEIGHT_SIGMA_M vertically (the barometer
-    takes it from there). Bias zero +- turn-on; mount identity +- mount_sigma_deg; baro offset
+    Position: position_sigma_m horizontally, START_HEIGHT_SIGMA_M vertically with the Earth's
+    curvature over position_sigma_m (the barometer takes it from there). Bias zero +- turn-on; mount identity +- mount_sigma_deg; baro offset
     0 +- baro_offset_sigma_m. The joint covariance is the first fix's prediction (its gate).
     """
     R, p = pose.rotation().matrix(), np.asarray(pose.translation())
@@ -36,7 +36,10 @@ def start_priors(t_ns: int, pose: gtsam.Pose3, v0: np.ndarray, position_sigma_m:
     values.insert(B(0), zero_bias)
     values.insert(M(0), gtsam.Rot3())
     values.insert(Z(0), np.zeros(1))
-    cov_t_body = R.T @ E @ np.diag([s**2, s**2, START_HEIGHT_SIGMA_M**2]) @ E.T @ R
+    # the prior is flat in the tangent plane at the start: a position s away along the ground lies
+    # s^2 / 2R below it (the barometer holds the height; 400 km off is 12.7 km below, 63 sigma of 200 m)
+    s_up = math.hypot(START_HEIGHT_SIGMA_M, s**2 / EARTH_RADIUS_M)
+    cov_t_body = R.T @ E @ np.diag([s**2, s**2, s_up**2]) @ E.T @ R
     cov6 = np.zeros((6, 6))
     cov6[:3, :3] = np.eye(3) * math.radians(START_ATTITUDE_SIGMA_DEG) ** 2  # the plate, before the mount is known
     cov6[3:, 3:] = cov_t_body
