@@ -166,7 +166,8 @@ class OnlineEstimator:
         """Per horizontal axis, the raw first fix's error from the start's own priors (``raw_fix_sigma_m``)."""
         R, p = pose.rotation().matrix(), np.asarray(pose.translation())
         fm = linearise_fix(obs.ecef_R_cam, obs.attitude_cov_cam_rad2, obs.exposure_s, m[0], m[1], R, p, v0,
-                           np.zeros(6), np.eye(3), self.R_bc0, gyro_noise_rad_s_rt_hz=self.imu.noise.gyro_noise_rad_s_rt_hz,
+                           np.zeros(6), np.eye(3), self.R_bc0,
+                           gyro_noise_rad_s_rt_hz=self.imu.noise.gyro_noise_rad_s_rt_hz,
                            accel_noise_m_s2_rt_hz=self.imu.noise.accel_noise_m_s2_rt_hz,
                            vehicle_accel_var=self.fixes.vehicle_accel_var)
         assert fm is not None  # free fall was refused before

@@ -22,7 +22,8 @@ def start_priors(t_ns: int, pose: gtsam.Pose3, v0: np.ndarray, position_sigma_m:
     Attitude: the plate's, to START_ATTITUDE_SIGMA_DEG (the mount is not known yet).
     Position: position_sigma_m horizontally, START_HEIGHT_SIGMA_M vertically with the Earth's
     curvature over position_sigma_m (the barometer takes it from there). Bias zero +- turn-on;
-    mount identity +- mount_sigma_deg; baro offset 0 +- baro_offset_sigma_m. The joint covariance is the first fix's prediction (its gate).
+    mount identity +- mount_sigma_deg; baro offset 0 +- baro_offset_sigma_m. The joint covariance
+    is the first fix's prediction (its gate).
     """
     R, p = pose.rotation().matrix(), np.asarray(pose.translation())
     zero_bias = gtsam.imuBias.ConstantBias()
