@@ -52,6 +52,7 @@ IMU_GRADES = _Choices("starfusion.sim.imu", "IMU_GRADES")
 SIM_IMU_GRADES = _Choices("starfusion.sim.imu", "SIMULATED_IMU_GRADES")
 BINNINGS = _Choices("starfusion.sim.simulate", "BINNINGS")
 FRAME_FORMATS = _Choices("starfusion.flightlog.writer", "FRAME_FORMATS")
+OUTPUT_FORMATS = _Choices("starfusion.outputs", "OUTPUT_FORMATS")
 COUPLINGS = _Choices("starfusion.fusion.config", "COUPLINGS")
 BIAS_MODELS = _Choices("starfusion.fusion.config", "BIAS_MODELS")
 GYRO_CALIBRATIONS = _Choices("starfusion.fusion.config", "GYRO_CALIBRATIONS")
@@ -62,13 +63,34 @@ def _print_warning(message, category, filename, lineno, file=None, line=None):
     print(f"warning: {message}", file=sys.stderr)
 
 
-def _read_log(path: str):
+def _log_args(p) -> None:
+    """How a log's topics and frames are read (docs/flight_log.md, "Topics and frames of other recorders")."""
+    g = p.add_argument_group("reading the log")
+    g.add_argument("--topic", action="append", default=[], metavar="ROLE=TOPIC",
+                   help="the topic serving a stream, e.g. imu=/mavros/imu/data_raw or image=/cam/image_raw/compressed "
+                        "(repeatable; roles: imu, image, camera_info, exposure, tf_static, tf, gnss, baro, truth, ...)")
+    g.add_argument("--topics", default=None, metavar="FILE", help="JSON or YAML mapping of role to topic (--topic wins)")
+    g.add_argument("--body-frame", default=None,
+                   help="tf frame of the vehicle body (default: the root of the tf tree holding the IMU and the camera)")
+    g.add_argument("--body-axes", choices=("auto", "frd", "flu"), default="auto",
+                   help="the body frame's axes; auto (default): FRD for 'body' and '*_frd' names, else FLU (REP 103)")
+
+
+def _read_options(args) -> dict:
+    """read_flight_log keywords from _log_args' options (absent on commands without them: the defaults)."""
+    from starfusion.flightlog.topic_map import parse_topic_overrides
+
+    return {"topics": parse_topic_overrides(getattr(args, "topic", None), getattr(args, "topics", None)),
+            "body_frame": getattr(args, "body_frame", None), "body_axes": getattr(args, "body_axes", "auto")}
+
+
+def _read_log(path: str, args=None):
     """read_flight_log, printing what the reader found (loss, damage, suspicious data) on stderr."""
     from starfusion.flightlog import read_flight_log
     from starfusion.flightlog.summary import data_loss_verdict
     from starfusion.flightlog.types import IssueKind
 
-    log = read_flight_log(path)
+    log = read_flight_log(path, **(_read_options(args) if args is not None else {}))
     shown = [i for i in log.issues if i.kind != IssueKind.MISSING_TOPIC]  # the command says what it needs
     for issue in shown[:_MAX_ISSUE_LINES]:
         print(f"warning: {path}: {issue}", file=sys.stderr)
@@ -92,6 +114,7 @@ def _status_with_losses(status: int, *logs: tuple[str, object]) -> int:
 
 def _interrupted(output, what: str) -> int:
     """Ctrl-C or SIGTERM: the partial output keeps what was written, under its ``.partial`` name."""
+    output.seal()  # a rosbag2 folder gets its metadata.yaml when its MCAP was finished
     if output.partial.exists():
         print(f"interrupted: {output.partial} holds {what} (not renamed to {output.path}: incomplete)", file=sys.stderr)
     else:
@@ -108,10 +131,10 @@ class _Durable:
     block, committed when it ends, removed if it fails, kept (and said so) if it is interrupted
     (``starfusion.outputs``). An output path that is an input is refused at once."""
 
-    def __init__(self, path: str, inputs: Sequence[str | None], what: str = "what was written"):
+    def __init__(self, path: str, inputs: Sequence[str | None], what: str = "what was written", format: str = "mcap"):
         from starfusion.outputs import DurableOutput
 
-        self.output = DurableOutput(path, inputs=inputs)
+        self.output = DurableOutput(path, inputs=inputs, format=format)
         self.what = what
 
     def __enter__(self):
@@ -181,6 +204,23 @@ def _floats(text: str, n: tuple[int, ...], what: str) -> tuple[float, ...]:
 
 def _add_output_option(p, what: str) -> None:
     p.add_argument("-o", "--output", required=True, help=what)
+
+
+def _add_output_format_options(p, *, odometry: bool = False) -> None:
+    p.add_argument("--format", choices=OUTPUT_FORMATS, default="mcap",
+                   help="mcap (default): OUT is one MCAP file; ros2: OUT is a rosbag2 folder (OUT/OUT_0.mcap and "
+                        "metadata.yaml) that ros2 bag reads")
+    if odometry:
+        p.add_argument("--map-frame", default="map",
+                       help="name of the ENU tangent frame the nav_msgs/Odometry poses are in (default map; "
+                            "earth -> map on /tf_static)")
+        p.add_argument("--map-origin", default=None, metavar="LAT,LON,H",
+                       help="origin of the map frame: geodetic deg, deg, ellipsoidal m (default: the first estimated position)")
+
+
+def _map_options(args) -> dict:
+    origin = None if args.map_origin is None else _floats(args.map_origin, (3,), "--map-origin")
+    return {"map_frame": args.map_frame, "map_origin": origin}
 
 
 def _add_solver_option(p) -> None:
@@ -576,12 +616,14 @@ def _add_fix_log(sub) -> None:
         "no frame could be fixed.",
     )
     p.add_argument("log", help="MCAP flight log with /imu, /star_camera/image, camera_info and /tf_static")
-    _add_output_option(p, "MCAP file for the fixes")
+    _add_output_option(p, "MCAP file for the fixes (a rosbag2 folder with --format ros2)")
     p.add_argument("--vertical", choices=VERTICALS, default="accelerometer",
                    help="accelerometer (default: the specific force over the exposure) or truth (simulated logs)")
     p.add_argument("--sigma-up-arcsec", type=float, default=None,
                    help="1-sigma of the vertical (default 206\" = 1 mg for the accelerometer, 0 for truth)")
     p.add_argument("--json", action="store_true", help="one JSON line per frame on stdout")
+    _add_output_format_options(p)
+    _log_args(p)
     p.set_defaults(func=_cmd_fix_log)
 
 
@@ -589,8 +631,8 @@ def _cmd_fix_log(args) -> int:
     from starfusion.flightlog.writer import FlightLogWriter
     from starfusion.logfix import FIX_LOG_METADATA, UNKNOWN_ALTITUDE_VARIANCE_M2, fix_flight_log, vertical_sigma_arcsec
 
-    output = _Durable(args.output, [args.log], "the fixes made so far")  # refuses an input as output now
-    log = _read_log(args.log)
+    output = _Durable(args.output, [args.log], "the fixes made so far", args.format)  # refuses an input as output now
+    log = _read_log(args.log, args)
 
     def write(f) -> None:
         if args.json:
@@ -601,7 +643,7 @@ def _cmd_fix_log(args) -> int:
             out.write_fix(f.t_utc_ns, f.latitude_deg, f.longitude_deg, float("nan"), cov_enu)
 
     sigma_up = vertical_sigma_arcsec(args.vertical, args.sigma_up_arcsec)
-    with output as target, FlightLogWriter(target.partial, metadata={"source_log": str(args.log), "vertical": args.vertical,
+    with output as target, FlightLogWriter(target.prepare(), metadata={"source_log": str(args.log), "vertical": args.vertical,
                                                                      "sigma_up_arcsec": sigma_up}) as out:
         out.write_source_metadata(args.log, log)
         result = fix_flight_log(log, vertical=args.vertical, sigma_up_arcsec=sigma_up, on_fix=write)
@@ -618,7 +660,7 @@ def _cmd_fix_log(args) -> int:
 
 def _fusion_args(p) -> None:
     p.add_argument("log", help="MCAP flight log with /imu, /star_camera/image, camera_info, /tf_static (and /baro)")
-    _add_output_option(p, "MCAP file for /starfusion/trajectory")
+    _add_output_option(p, "MCAP file for /starfusion/trajectory and odometry (a rosbag2 folder with --format ros2)")
     p.add_argument("--imu-grade", choices=IMU_GRADES, default="tactical",
                    help="the IMU's datasheet class (docs/sensors.md): sets the preintegration noise and bias priors")
     p.add_argument("--coupling", choices=COUPLINGS, default="tight",
@@ -646,6 +688,8 @@ def _fusion_args(p) -> None:
     p.add_argument("--star-trails", action=argparse.BooleanOptionalAction, default=True,
                    help="the camera's rate during each exposure from its stars' smear (default: on)")
     p.add_argument("--progress", action="store_true", help="progress on stderr")
+    _add_output_format_options(p, odometry=True)
+    _log_args(p)
 
 
 def _fusion_config(args, **kw):
@@ -664,10 +708,16 @@ def _run_fusion_cmd(args, *, smooth: bool, estimators: tuple[str, ...], **kw) ->
     from starfusion.outputs import DurableOutput
 
     cfg = _fusion_config(args, **kw)
-    output = DurableOutput(args.output, inputs=[args.log])
-    log = _read_log(args.log)
+    output = DurableOutput(args.output, inputs=[args.log], format=args.format)
+    map_options = _map_options(args)
+    log = _read_log(args.log, args)
     progress = (lambda m: print(m, file=sys.stderr, flush=True)) if args.progress else None
-    out = FusionOutput(output.partial, source=args.log, config=cfg, estimators=estimators, source_log=log)
+    target = output.prepare()
+    try:
+        out = FusionOutput(target, source=args.log, config=cfg, estimators=estimators, source_log=log, **map_options)
+    except BaseException:
+        output.discard()
+        raise
     try:
         result, fixes = fuse_flight_log(log, cfg, smooth=smooth, start_from_gnss=args.start_from_gnss, progress=progress,
                                         on_state=out.online_state)
@@ -726,6 +776,7 @@ def _add_evaluate(sub) -> None:
     p.add_argument("--max-diff-s", type=float, default=0.2, help="largest time to the nearest truth sample")
     p.add_argument("--plot-dir", default=None, help="write error-versus-time and track PNGs here")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    _log_args(p)
     p.set_defaults(func=_cmd_evaluate)
 
 
@@ -733,8 +784,8 @@ def _cmd_evaluate(args) -> int:
     from starfusion.errors import InputError
     from starfusion.evaluate import evaluate_track, plot_evaluation
 
-    est_log = _read_log(args.output_log)
-    truth_log = _read_log(args.truth)
+    est_log = _read_log(args.output_log, args)
+    truth_log = _read_log(args.truth, args)
     truth = truth_log.gnss
     streams = {}
     if len(est_log.zenith_fixes):
@@ -766,7 +817,8 @@ def _cmd_evaluate(args) -> int:
 def _add_log_info(sub) -> None:
     p = sub.add_parser("log-info", help="summarise a flight log (topics, rates, issues found while reading)",
                        description="Exit status 1 when the reader lost or dropped data (see docs/flight_log.md).")
-    p.add_argument("log", help="MCAP flight log")
+    p.add_argument("log", help="MCAP flight log, or a rosbag2 directory")
+    _log_args(p)
     p.set_defaults(func=_cmd_log_info)
 
 
@@ -774,7 +826,7 @@ def _cmd_log_info(args) -> int:
     from starfusion.flightlog.mcap_io import read_flight_log
     from starfusion.flightlog.summary import summarize
 
-    log = read_flight_log(args.log)
+    log = read_flight_log(args.log, **_read_options(args))
     print(summarize(log))
     # 1 only when data was lost or dropped; damage that holds no data (magic, summary) and
     # informational issues (e.g. rosbag2's receive-time log_time) are printed but do not fail

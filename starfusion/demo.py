@@ -133,7 +133,7 @@ def run_sample_flight(out: TextIO, out_dir: Path, every: int = 10) -> list[float
               f"{s.file_size_bytes / 1e6:.0f} MB in {s.wall_time_s:.1f} s ({s.real_time_factor:.1f}x real time)\n")
     log = read_flight_log(path)
     camera = log.camera_info.to_camera_model()
-    body_R_cam = log.transform("body", "star_camera").parent_R_child
+    body_R_cam = log.require_mounting().body_R_cam
     solver = default_solver()
     errors, refused = [], []
     for frame in log.frames():

@@ -53,7 +53,7 @@ def vertical_sigma_arcsec(vertical: str, sigma_up_arcsec: float | None = None) -
 def accelerometer_up_body(log, t_ns: int, half_window_s: float) -> np.ndarray:
     """Unit vector opposite to gravity in the body frame: the mean specific force over the window
     (``strapdown.accelerometer_vertical``, no bias or acceleration known)."""
-    imu = log.imu
+    imu = log.imu_body
     lo = np.searchsorted(imu.t_ns, int(t_ns - half_window_s * NS_PER_S))
     hi = np.searchsorted(imu.t_ns, int(t_ns + half_window_s * NS_PER_S), side="right")
     if hi - lo < 1:
@@ -79,7 +79,7 @@ def camera_motion(log, frame, body_R_cam: np.ndarray):
     from starfusion.smear import CameraMotion
 
     exposure = frame.exposure_s if np.isfinite(frame.exposure_s) and frame.exposure_s > 0 else _DEFAULT_EXPOSURE_S
-    imu = log.imu
+    imu = log.imu_body
     t_mid = int(frame.t_ns)
     half_ns = int(_MOTION_WINDOW_EXPOSURES * 0.5 * exposure * NS_PER_S)
     lo = np.searchsorted(imu.t_ns, t_mid - half_ns)
@@ -228,7 +228,7 @@ def fix_flight_log(
     if vertical == "truth" and len(log.truth) == 0:
         raise InputError("vertical 'truth' needs a simulated log with /truth/state; pass vertical='accelerometer'")
     camera = log.camera_info.to_camera_model()
-    body_R_cam = log.transform("body", "star_camera").parent_R_child
+    body_R_cam = log.require_mounting().body_R_cam
     sigma_up_arcsec = vertical_sigma_arcsec(vertical, sigma_up_arcsec)
     solver = default_solver() if solver is None else solver
     if vertical == "truth":

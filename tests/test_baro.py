@@ -142,7 +142,7 @@ def test_log_without_baro_reads_empty():
     buf = io.BytesIO()
     with FlightLogWriter(buf) as w:
         for k in range(10):
-            w.write_imu(T0 + k * 10 * MS, [0.0, 0.0, 9.81], [0.0, 0.0, 0.0])
+            w.write_imu(T0 + k * 10 * MS, [0.0, 0.0, -9.81], [0.0, 0.0, 0.0])
     log = read_flight_log(io.BytesIO(buf.getvalue()))
     assert len(log.baro) == 0 and log.baro.frame_id == "baro"
     assert not [i for i in log.issues if i.topic == "/baro" or i.kind in LOSS_KINDS]

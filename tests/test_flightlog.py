@@ -51,7 +51,7 @@ def make_streams(rng, seconds=2.0):
     """Seeded streams: 100 Hz IMU, 1 Hz 64x48 mono16 frames, 5 Hz GNSS, 10 Hz truth."""
     n_imu = int(100 * seconds)
     t_imu = T0 + np.arange(n_imu, dtype=np.int64) * 10 * MS + 123  # odd ns: exactness matters
-    imu = ImuStream(t_imu, np.array([0.0, 0.0, 9.81]) + rng.normal(0, 0.02, (n_imu, 3)), rng.normal(0, 1e-3, (n_imu, 3)), "imu")
+    imu = ImuStream(t_imu, np.array([0.0, 0.0, -9.81]) + rng.normal(0, 0.02, (n_imu, 3)), rng.normal(0, 1e-3, (n_imu, 3)), "imu")
     n_g = int(5 * seconds)
     t_g = T0 + np.arange(n_g, dtype=np.int64) * 200 * MS + 7
     cov = np.array([np.diag(rng.uniform(1, 4, 3)) + 0.1 for _ in range(n_g)])
@@ -285,15 +285,15 @@ def test_summarize_names_topics_and_issues(log_bytes):
 
 def test_writer_refuses_bad_input():
     with FlightLogWriter(io.BytesIO()) as w:
-        w.write_imu(T0, [0, 0, 9.8], [0, 0, 0])
+        w.write_imu(T0, [0, 0, -9.8], [0, 0, 0])
         with pytest.raises(InputError, match="strictly increasing"):
-            w.write_imu(T0, [0, 0, 9.8], [0, 0, 0])
+            w.write_imu(T0, [0, 0, -9.8], [0, 0, 0])
         with pytest.raises(InputError, match="finite"):
-            w.write_imu(T0 + 1, [0, math.nan, 9.8], [0, 0, 0])
+            w.write_imu(T0 + 1, [0, math.nan, -9.8], [0, 0, 0])
         with pytest.raises(InputError, match="integer ns"):
-            w.write_imu(float(T0 + 2), [0, 0, 9.8], [0, 0, 0])
+            w.write_imu(float(T0 + 2), [0, 0, -9.8], [0, 0, 0])
         with pytest.raises(InputError, match="2038"):
-            w.write_imu(parse_utc_ns("2040-01-01T00:00:00Z"), [0, 0, 9.8], [0, 0, 0])
+            w.write_imu(parse_utc_ns("2040-01-01T00:00:00Z"), [0, 0, -9.8], [0, 0, 0])
         with pytest.raises(InputError, match="unit quaternion"):
             w.write_truth(T0, [1, 2, 3], [0, 0, 0], [1, 1, 0, 0], [0, 0, 0], [0, 0, 0])
         with pytest.raises(InputError, match="estimator"):
@@ -336,7 +336,7 @@ def stamp(t):
     return {"sec": t // 10**9, "nanosec": t % 10**9}
 
 
-def imu_msg(t, accel=(0.0, 0.0, 9.81), gyro=(0.0, 0.0, 0.0)):
+def imu_msg(t, accel=(0.0, 0.0, -9.81), gyro=(0.0, 0.0, 0.0)):
     return {"header": {"stamp": stamp(t), "frame_id": "imu_link"},
             "orientation": {"w": 1.0}, "orientation_covariance": [-1.0] + [0.0] * 8,
             "angular_velocity": dict(zip("xyz", map(float, gyro))), "angular_velocity_covariance": [0.0] * 9,
@@ -345,7 +345,7 @@ def imu_msg(t, accel=(0.0, 0.0, 9.81), gyro=(0.0, 0.0, 0.0)):
 
 def imu_file(stamps, accel=None, gyro=None, log_times=None):
     n = len(stamps)
-    accel = np.tile([0.0, 0.0, 9.81], (n, 1)) if accel is None else accel
+    accel = np.tile([0.0, 0.0, -9.81], (n, 1)) if accel is None else accel
     gyro = np.zeros((n, 3)) if gyro is None else gyro
     log_times = stamps if log_times is None else log_times
     return foreign_file([("/imu", msgs.IMU, int(lt), imu_msg(int(t), a, g)) for t, lt, a, g in zip(stamps, log_times, accel, gyro)])
@@ -373,16 +373,15 @@ def test_rosbag2_style_file(rng):
         {"header": {"stamp": stamp(T0), "frame_id": "body"}, "child_frame_id": "imu_link", "transform": {"rotation": {"w": 1.0}}}]}))
     log = read_flight_log(io.BytesIO(foreign_file(messages)))
     np.testing.assert_array_equal(log.imu.t_ns, T0 + np.arange(4) * 10**9)  # header stamps, not receive times
-    mism = log.issues_of(IssueKind.STAMP_MISMATCH)
-    assert {i.topic for i in mism} == {"/imu", "/star_camera/image"}  # time series; camera_info is configuration
-    assert "median 2.000 ms" in log.issues_of(IssueKind.STAMP_MISMATCH, "/imu")[0].message
+    assert not log.issues_of(IssueKind.STAMP_MISMATCH)  # receive delays of 2-4 ms
+    assert log.recorder_latency_ms == {"/imu": (2.0, 2.0), "/star_camera/image": (4.0, 4.0)}
     renorm = log.issues_of(IssueKind.BAD_QUATERNION)
     assert len(renorm) == 1 and "renormalised" in renorm[0].message
     np.testing.assert_allclose(np.linalg.norm(log.transform("body", "star_camera").parent_quat_wxyz_child), 1.0, atol=1e-15)
     assert log.frame_encodings == ("mono16",) * 4
     for f in log.frames():
         np.testing.assert_array_equal(f.image, img)
-    assert {i.kind for i in log.issues} == {IssueKind.STAMP_MISMATCH, IssueKind.BAD_QUATERNION}
+    assert {i.kind for i in log.issues} == {IssueKind.BAD_QUATERNION}
     # image_transport's compressed format string, on the image topic
     pngs = [("/star_camera/image", msgs.COMPRESSED_IMAGE, T0 + k,
              {"header": {"stamp": stamp(T0 + k)}, "format": "mono16; png compressed ", "data": png}) for k in range(2)]
@@ -419,7 +418,7 @@ def test_missing_topics_give_issues_and_empty_streams():
 
 def test_non_monotonic_stamps_are_sorted():
     t = T0 + np.array([0, 10, 20, 15, 30, 40]) * MS
-    accel = np.tile([0.0, 0.0, 9.81], (6, 1)) + np.arange(6)[:, None] * 0.01
+    accel = np.tile([0.0, 0.0, -9.81], (6, 1)) + np.arange(6)[:, None] * 0.01
     log = read_flight_log(io.BytesIO(imu_file(t, accel)))
     issue = one_issue(log, IssueKind.NON_MONOTONIC)
     assert issue.index == 3 and issue.indices == (3,) and "sorted" in issue.message
@@ -429,7 +428,7 @@ def test_non_monotonic_stamps_are_sorted():
 
 def test_duplicate_stamps_keep_the_first():
     t = T0 + np.array([0, 10, 10, 20, 20, 30]) * MS
-    accel = np.tile([0.0, 0.0, 9.81], (6, 1)) + np.arange(6)[:, None] * 0.01
+    accel = np.tile([0.0, 0.0, -9.81], (6, 1)) + np.arange(6)[:, None] * 0.01
     log = read_flight_log(io.BytesIO(imu_file(t, accel)))
     issue = one_issue(log, IssueKind.DUPLICATE_STAMP)
     assert issue.indices == (2, 4) and "dropped" in issue.message
@@ -438,7 +437,7 @@ def test_duplicate_stamps_keep_the_first():
 
 def test_nan_imu_samples_are_dropped_and_named():
     n = 20
-    accel = np.tile([0.0, 0.0, 9.81], (n, 1))
+    accel = np.tile([0.0, 0.0, -9.81], (n, 1))
     gyro = np.zeros((n, 3))
     accel[4, 1] = np.nan
     gyro[11, 2] = np.inf
@@ -470,9 +469,14 @@ def test_accel_in_g_is_flagged():
 
 def test_stamp_log_time_mismatch_and_zero_stamps_and_boot_clock():
     t = T0 + np.arange(6) * 10 * MS
+    # a recorder's receive delay (log_time after the stamp, within 2 s) is noted, not an issue
     log = read_flight_log(io.BytesIO(imu_file(t, log_times=t + np.array([0, 0, 5, 0, 0, 7]) * MS)))
-    issue = one_issue(log, IssueKind.STAMP_MISMATCH)
-    assert issue.indices == (2, 5)
+    assert not log.issues_of(IssueKind.STAMP_MISMATCH) and log.recorder_latency_ms == {"/imu": (0.0, 7.0)}
+    # log_time before the stamp, or seconds after it: the clocks disagree
+    for off_ms in ([0, 0, -5, 0, 0, 7], [0, 0, 5, 0, 0, 2500]):
+        log = read_flight_log(io.BytesIO(imu_file(t, log_times=t + np.array(off_ms) * MS)))
+        issue = one_issue(log, IssueKind.STAMP_MISMATCH)
+        assert issue.indices == (2, 5) and not log.recorder_latency_ms
     np.testing.assert_array_equal(log.imu.t_ns, t)
     stamps = t.copy()
     stamps[1] = 0
@@ -647,7 +651,7 @@ WRITER_SCRIPT = textwrap.dedent(
     k = 0
     while True:
         t = t0 + k * 10_000_000
-        w.write_imu(t, [0.0, 0.0, 9.81], [0.0, 0.0, k * 1e-6])
+        w.write_imu(t, [0.0, 0.0, -9.81], [0.0, 0.0, k * 1e-6])
         if k % 100 == 0:
             w.write_frame(t, rng.integers(0, 60000, (48, 64)).astype(np.uint16), exposure_s=0.5)
         if k % 50 == 49:

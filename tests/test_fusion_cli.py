@@ -42,6 +42,28 @@ def test_smooth_writes_both_estimators_with_covariances(rendered, capsys):
     assert summary["trajectory_smoothed"]["horizontal_m"]["rms_m"] < 50_000
 
 
+def test_smooth_format_ros2_on_a_rendered_flight(rendered, capsys):
+    """The rosbag2 folder of a real run: rosbags lists and decodes Odometry and NavSatFix, one per state."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    d, path = rendered
+    out = d / "fused_bag"
+    assert main(["smooth", str(path), "-o", str(out), "--format", "ros2"]) == 0
+    log = read_flight_log(out)
+    n = {name: len(tr) for name, tr in log.trajectories.items()}
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    with Reader(out) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+        assert counts == {"/starfusion/trajectory": n["online"] + n["smoothed"], "/tf_static": 1,
+                          "/starfusion/odometry/online": n["online"], "/starfusion/odometry/smoothed": n["smoothed"]}
+        odo = [store.deserialize_cdr(raw, c.msgtype) for c, _, raw in reader.messages()
+               if c.topic == "/starfusion/odometry/smoothed"]
+    assert len(odo) == n["smoothed"] and all(m.child_frame_id == "body" and m.header.frame_id == "map" for m in odo)
+    # a 20-s drone flight stays within a few km of the first state in the map frame
+    assert max(np.hypot(m.pose.pose.position.x, m.pose.pose.position.y) for m in odo) < 50_000
+
+
 def test_run_online_with_fixed_lag_and_gnss_start(rendered, capsys):
     d, path = rendered
     out = d / "online.mcap"

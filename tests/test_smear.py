@@ -277,7 +277,7 @@ def _gyro_log(rate_fn, *, sigma_rad_s, seed=3, rate_hz=100.0):
     t = np.arange(0.0, 4.0, 1.0 / rate_hz)
     w = np.array([rate_fn(x) for x in t]) + np.random.default_rng(seed).normal(0.0, sigma_rad_s, (t.size, 3))
     imu = SimpleNamespace(t_ns=(t * 1e9).astype(np.int64), gyro_body_rad_s=w)
-    return SimpleNamespace(imu=imu), SimpleNamespace(t_ns=int(2.0e9), exposure_s=0.5)
+    return SimpleNamespace(imu=imu, imu_body=imu), SimpleNamespace(t_ns=int(2.0e9), exposure_s=0.5)
 
 
 def test_gyro_motion_sigmas_and_the_misfit_of_a_roll_in():

@@ -355,7 +355,7 @@ def flight_rows(log, variants=(("gyro", None, True), ("previous", None, False)),
     from starfusion.strapdown import so3_log
 
     camera = log.camera_info.to_camera_model()
-    body_R_cam = log.transform("body", "star_camera").parent_R_child
+    body_R_cam = log.require_mounting().body_R_cam
     solver = default_solver()
     options = FixOptions(time_sigma_s=0.0)  # as fix-log --vertical truth
     if attitude:

@@ -48,6 +48,16 @@ class Rejection:
     reason: str
 
 
+# rosbag2 logs the time a message was received: a frame arrives after its exposure and readout.
+RECORDER_LATENCY_MAX_NS = 2_000_000_000
+
+
+def is_recorder_latency(log_minus_stamp_ns: np.ndarray) -> bool:
+    """log_time - stamp all within [0, 2 s]: a recorder's receive delay, not a clock problem (no issue)."""
+    d = np.asarray(log_minus_stamp_ns)
+    return bool(d.size) and int(d.min()) >= 0 and int(d.max()) <= RECORDER_LATENCY_MAX_NS
+
+
 def clean(
     topic: str,
     stamp_ns: np.ndarray,
@@ -82,7 +92,7 @@ def clean(
         t[zero] = log_t[zero]
         issue(IssueKind.STAMP_MISSING, idx, f"{len(idx)} of {n} messages have a zero header stamp ({{idx}}); their MCAP log_time is used")
     mism = (~zero) & (t != log_t)
-    if mism.any():
+    if mism.any() and not is_recorder_latency(log_t[mism] - t[mism]):
         idx = np.flatnonzero(mism)
         off_ms = (log_t[idx] - t[idx]) / 1e6
         issue(IssueKind.STAMP_MISMATCH, idx,

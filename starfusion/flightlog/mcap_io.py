@@ -1,7 +1,8 @@
 """Reading flight logs from MCAP (docs/flight_log.md); the writer is in ``writer.py``.
 
-``read_flight_log`` takes a path (a file, or a rosbag2 directory holding one
-.mcap) or a seekable binary file object. It reads rosbag2 recordings as they
+``read_flight_log`` takes a path (a file, or a rosbag2 directory: its .mcap
+files read as one log in the order of metadata.yaml, ``rosbag2_dir``) or a
+seekable binary file object. It reads rosbag2 recordings as they
 are: ROS 2 message types decoded with mcap-ros2-support from the schemas in
 the file, header stamps as sensor time. Bytes are walked by
 ``mcap_scan.McapScanner``, which survives truncated and damaged files; this
@@ -19,7 +20,7 @@ import math
 import os
 import struct
 from collections import defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import IO, Any, Callable, Iterator, Sequence
 
@@ -28,12 +29,14 @@ from mcap.records import Channel, Message, Schema
 
 from starfusion.errors import InputError
 from starfusion.timeutil import NS_PER_S
-from starfusion.flightlog import checks
+from starfusion.flightlog import checks, rosbag2_dir, tf_tree, topic_map
 from starfusion.flightlog import ros2_schemas as msgs
 from starfusion.flightlog.mcap_scan import ChunkError, Location, McapScanner, read_message, decode_chunk, read_record_at
+from starfusion.flightlog.rosbag2_dir import Rosbag2Metadata
 from starfusion.flightlog.types import (
     DEFAULT_TOPICS,
     BaroStream,
+    BodyMounting,
     CameraFrame,
     CameraInfo,
     FlightLog,
@@ -50,7 +53,6 @@ from starfusion.flightlog.types import (
 )
 from starfusion.flightlog.writer import TRUTH_METADATA
 
-BODY_FRAME = "body"
 
 # role -> message types accepted on its topic
 _ACCEPTED = {
@@ -59,6 +61,7 @@ _ACCEPTED = {
     "camera_info": {msgs.CAMERA_INFO},
     "exposure": {msgs.EXPOSURE},
     "tf_static": {msgs.TF_MESSAGE},
+    "tf": {msgs.TF_MESSAGE},
     "gnss": {msgs.NAV_SAT_FIX},
     "baro": {msgs.FLUID_PRESSURE},
     "truth": {msgs.NAV_STATE},
@@ -80,13 +83,23 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 class _Opener:
-    """A path (re-opened for every pass) or a caller's seekable file object (never closed here)."""
+    """The files a log is read from, in order: one path, a rosbag2 directory's parts, or a caller's file object.
+
+    Paths are re-opened for every pass; a caller's seekable file object is
+    never closed here. ``paths``: the files, read as one log in this order
+    (``part_names`` names them; empty for a file object); ``bag``: a
+    directory's metadata.yaml; ``issues``: what the directory itself gets
+    wrong (missing parts, an inferred order).
+    """
 
     def __init__(self, source: str | os.PathLike | IO[bytes]):
+        self.bag: Rosbag2Metadata | None = None
+        self.issues: list[LogIssue] = []
         if hasattr(source, "read"):
-            self.path = None
+            self.paths: list[Path] = []
             self.fileobj: IO[bytes] | None = source  # type: ignore[assignment]
             self.name = str(getattr(source, "name", "<stream>"))
+            self.part_names = [self.name]
             try:
                 seekable = source.seekable()  # type: ignore[union-attr]
             except (AttributeError, ValueError):
@@ -95,29 +108,94 @@ class _Opener:
                 raise InputError(f"{self.name}: pass a path or a seekable binary file (frames are re-read from it)")
             return
         path = Path(source)
-        if path.is_dir():
-            found = sorted(path.glob("*.mcap"))
-            if len(found) != 1:
-                listing = ", ".join(p.name for p in found) or "none"
-                raise InputError(f"{path} is a directory with {len(found)} .mcap files ({listing}); pass one .mcap file")
-            path = found[0]
-        if not path.exists():
-            raise InputError(f"{path}: no such file; pass the path of an MCAP flight log")
-        self.path = path
         self.fileobj = None
-        self.name = str(path)
+        if path.is_dir():
+            self.paths, listed = self._directory(path)
+            self.name = str(path) if listed > 1 else str(self.paths[0])
+        else:
+            if not path.exists():
+                raise InputError(f"{path}: no such file; pass the path of an MCAP flight log")
+            self.paths = [path]
+            self.name = str(path)
+        self.part_names = [str(p) for p in self.paths]
+
+    def _directory(self, path: Path) -> tuple[list[Path], int]:
+        """A rosbag2 directory -> (its .mcap parts in recording order, how many files it should have)."""
+        found = [p for p in path.glob("*.mcap") if p.is_file()]
+        found_names = rosbag2_dir.name_order(p.name for p in found)
+        listing = ", ".join(found_names) or "none"
+        meta_path = path / rosbag2_dir.METADATA_FILE
+        if not meta_path.exists():
+            if not found:
+                others = sorted(p.name for p in path.glob("*.db3"))
+                hint = f" (it holds {', '.join(others)}: SQLite storage; convert it to MCAP with `ros2 bag convert`)" if others else ""
+                raise InputError(f"{path} is a directory with 0 .mcap files{hint}; pass an MCAP flight log or a rosbag2 directory")
+            order = found_names
+            if len(order) > 1:
+                self.issues.append(LogIssue("", None, IssueKind.BAG_METADATA,
+                                            f"{path} has no {rosbag2_dir.METADATA_FILE}: its {len(order)} .mcap files are read as one log "
+                                            f"in the order of the numbers in their names ({', '.join(order)})"))
+            return [path / n for n in order], len(order)
+        try:
+            self.bag = rosbag2_dir.parse_metadata(meta_path.read_text(encoding="utf-8", errors="replace"))
+        except (OSError, rosbag2_dir.BagMetadataError) as exc:
+            why = f"cannot be read ({exc.strerror})" if isinstance(exc, OSError) else str(exc)
+            if len(found) != 1:
+                raise InputError(f"{meta_path} {why}, and {path} is a directory with {len(found)} .mcap files ({listing}): "
+                                 f"repair {rosbag2_dir.METADATA_FILE}, remove it to read the files in the order of their names, "
+                                 "or pass one .mcap file") from exc
+            self.issues.append(LogIssue("", None, IssueKind.BAG_METADATA,
+                                        f"{meta_path} {why}; the directory's one .mcap file is read (message counts not checked)"))
+            return found, 1
+        bag = self.bag
+        if bag.storage.lower() != "mcap":
+            raise InputError(f"{path}: the bag's storage is {bag.storage!r} ({', '.join(bag.files)}); the reader takes MCAP storage: "
+                             f"convert the bag with `ros2 bag convert` (storage_id: mcap)")
+        if bag.compression_mode:
+            raise InputError(f"{path}: the bag is compressed by rosbag2 ({bag.compression_format or '?'}, compression_mode "
+                             f"{bag.compression_mode}); the reader takes uncompressed MCAP files (MCAP's own chunk compression is fine): "
+                             "convert it with `ros2 bag convert` without compression")
+        parts, missing = [], []
+        for k, rel in enumerate(bag.files):
+            p = path / rel
+            if not p.is_file() and (path / Path(rel).name).is_file():
+                p = path / Path(rel).name  # rosbag2 before Galactic put the bag's directory in front
+            if p.is_file():
+                parts.append(p)
+            else:
+                missing.append((k, rel, p))
+        if not parts:
+            raise InputError(f"{meta_path} lists {', '.join(bag.files)}, and none of them is in {path}; "
+                             f"the directory has {len(found)} .mcap files ({listing})")
+        for k, rel, p in missing:
+            n = bag.file_count(rel)
+            self.issues.append(LogIssue("", None, IssueKind.LOST,
+                                        f"{p.name}, part {k + 1} of {len(bag.files)} in {rosbag2_dir.METADATA_FILE}, is missing; its "
+                                        + (f"{n} messages are lost" if n is not None else "messages are lost")))
+        for p in parts:
+            if p.suffix != ".mcap":
+                raise InputError(f"{meta_path} lists {p.name}, not an .mcap file; the reader takes MCAP storage")
+        unlisted = sorted(set(p.resolve() for p in found) - set(p.resolve() for p in parts + [m[2] for m in missing]))
+        if unlisted:
+            self.issues.append(LogIssue("", None, IssueKind.BAG_METADATA,
+                                        f"{', '.join(p.name for p in unlisted)} in {path} not listed in {rosbag2_dir.METADATA_FILE}; not read"))
+        if bag.version > rosbag2_dir.NEWEST_VERSION:
+            self.issues.append(LogIssue("", None, IssueKind.BAG_METADATA,
+                                        f"{rosbag2_dir.METADATA_FILE} is version {bag.version}, newer than the reader knows "
+                                        f"({rosbag2_dir.NEWEST_VERSION}); read by the fields it knows"))
+        return parts, len(bag.files)
 
     @contextlib.contextmanager
-    def open(self) -> Iterator[tuple[IO[bytes], int]]:
+    def open(self, part: int = 0) -> Iterator[tuple[IO[bytes], int]]:
         if self.fileobj is not None:
             f = self.fileobj
             f.seek(0, io.SEEK_END)
             yield f, f.tell()
             return
         try:
-            f = open(self.path, "rb")  # type: ignore[arg-type]
+            f = open(self.paths[part], "rb")
         except OSError as exc:
-            raise InputError(f"{self.name}: cannot open it ({exc.strerror})") from exc
+            raise InputError(f"{self.part_names[part]}: cannot open it ({exc.strerror})") from exc
         with f:
             yield f, os.fstat(f.fileno()).st_size
 
@@ -208,12 +286,26 @@ def _image_pixels(kind: str, m) -> np.ndarray:
 # -- frames, read lazily -----------------------------------------------------------------
 
 
+# Channel ids are per file (uint16); in a log of several files (a split rosbag2 bag) the reader
+# numbers a channel part << _PART_SHIFT | its id in the file, so every id is unique across the parts.
+_PART_SHIFT = 16
+
+
+def _log_channel_id(part: int, channel_id: int) -> int:
+    return (part << _PART_SHIFT) | channel_id
+
+
+def _part_of(log_channel_id: int) -> tuple[int, int]:
+    """A log-wide channel id -> (part, the channel's id in that file)."""
+    return log_channel_id >> _PART_SHIFT, log_channel_id & ((1 << _PART_SHIFT) - 1)
+
+
 @dataclass(frozen=True)
 class _FrameRef:
     message_index: int
     t_ns: int
-    location: Location
-    channel_id: int
+    location: Location  # in the file of the channel's part
+    channel_id: int  # log-wide (_log_channel_id)
     kind: str  # schema name: Image or CompressedImage
     encoding: str
     width_px: int
@@ -232,21 +324,26 @@ class _McapFrameSource:
         self._decoders: dict[int, Callable[[bytes], Any]] = {}
 
     def read_frames(self, indices: Sequence[int]) -> Iterator[CameraFrame]:
-        with self._opener.open() as (f, _size):
-            cached: tuple[int, list] | None = None
+        with contextlib.ExitStack() as stack:
+            files: dict[int, IO[bytes]] = {}
+            cached: tuple[int, int, list] | None = None  # (part, chunk offset, its records)
             for k in indices:
                 ref = self._refs[k]
-                where = f"{self._opener.name}: frame {k} (message #{ref.message_index} at byte {ref.location.offset})"
+                part, file_channel_id = _part_of(ref.channel_id)
+                if part not in files:
+                    files[part] = stack.enter_context(self._opener.open(part))[0]
+                f = files[part]
+                where = f"{self._opener.part_names[part]}: frame {k} (message #{ref.message_index} at byte {ref.location.offset})"
                 try:
                     if ref.location.in_chunk >= 0:
-                        if cached is None or cached[0] != ref.location.offset:
+                        if cached is None or cached[:2] != (part, ref.location.offset):
                             _, body = read_record_at(f, ref.location.offset)
-                            cached = (ref.location.offset, decode_chunk(body))
-                        msg = cached[1][ref.location.in_chunk]
+                            cached = (part, ref.location.offset, decode_chunk(body))
+                        msg = cached[2][ref.location.in_chunk]
                     else:
                         _, body = read_record_at(f, ref.location.offset)
                         msg = read_message(body)
-                    if not isinstance(msg, Message) or msg.channel_id != ref.channel_id:
+                    if not isinstance(msg, Message) or msg.channel_id != file_channel_id:
                         raise ChunkError("the record there is no longer this frame")
                     dec = self._decoders.get(ref.channel_id)
                     if dec is None:
@@ -255,6 +352,86 @@ class _McapFrameSource:
                 except (ChunkError, _BadImage, ValueError, IndexError, struct.error) as exc:
                     raise InputError(f"{where} cannot be read again ({exc}); was the file changed since it was read?") from exc
                 yield CameraFrame(ref.t_ns, image, ref.exposure_s, ref.encoding, ref.frame_id, k)
+
+
+# -- the parts of a log, scanned in order -----------------------------------------------
+
+
+class _ScannedLog:
+    """What ``read_flight_log`` uses of a ``McapScanner``, over every part of a log read as one.
+
+    channels: log-wide channel id (``_log_channel_id``) -> its Channel (with
+    that id). header / summary: the first part's, the summary only when every
+    part has one with statistics (then the scanners have checked the counts).
+    topic_counts: messages read per topic, over the parts.
+    """
+
+    def __init__(self, issues: list[LogIssue]):
+        self.issues = issues
+        self.channels: dict[int, Channel] = {}
+        self.metadata: dict[str, dict[str, str]] = {}
+        self.header = None
+        self.summary = None
+        self.topic_counts: dict[str, int] = defaultdict(int)
+
+
+def _scan(opener: _Opener, col: _Collector) -> _ScannedLog:
+    """Every message of every part, in order, into ``col``; a split bag's channels renumbered log-wide."""
+    out = _ScannedLog(list(opener.issues))
+    n_parts = max(1, len(opener.paths))
+    summaries, unreadable = [], []
+    for part in range(n_parts):
+        name = opener.part_names[part]
+        renumbered: dict[int, Channel] = {}
+        try:
+            with opener.open(part) as (f, size):
+                scanner = McapScanner(f, size, name)
+                for ch, msg, loc in scanner.messages():
+                    if part:
+                        ch = renumbered.get(ch.id) or renumbered.setdefault(ch.id, replace(ch, id=_log_channel_id(part, ch.id)))
+                    out.topic_counts[ch.topic] += 1
+                    col.add(scanner, ch, msg, loc)
+                scanner.finish()
+        except InputError as exc:  # raised before any message: not MCAP, empty, cannot be opened
+            if n_parts == 1:
+                raise
+            unreadable.append(str(exc))
+            out.issues.append(LogIssue("", None, IssueKind.CORRUPT, f"{exc}; part {part + 1} of {n_parts}: its messages are lost"))
+            continue
+        if n_parts == 1:
+            out.issues += scanner.issues
+        else:
+            short = Path(name).name
+            out.issues += [LogIssue(i.topic, i.index, i.kind, f"{short}: {i.message}", i.indices) for i in scanner.issues]
+        for cid, ch in scanner.channels.items():
+            out.channels[_log_channel_id(part, cid)] = renumbered.get(cid) or (replace(ch, id=_log_channel_id(part, cid)) if part else ch)
+        for md_name, values in scanner.metadata.items():
+            out.metadata.setdefault(md_name, {}).update(values)
+        if out.header is None:
+            out.header = scanner.header
+        summaries.append(scanner.summary)
+    if len(unreadable) == n_parts:
+        raise InputError(f"{opener.name}: none of its {n_parts} .mcap files is readable ({'; '.join(unreadable)})")
+    if summaries and all(s is not None and s.statistics is not None for s in summaries) and not unreadable:
+        out.summary = summaries[0]
+    if opener.bag is not None:
+        out.issues += _bag_count_issues(opener.bag, out.topic_counts)
+    return out
+
+
+def _bag_count_issues(bag: Rosbag2Metadata, read: dict[str, int]) -> list[LogIssue]:
+    """metadata.yaml's message counts against what was read: a shortfall is ``lost``, more is informational."""
+    out, where = [], rosbag2_dir.METADATA_FILE
+    for topic, n in bag.topic_counts.items():
+        got = read.get(topic, 0)
+        if got < n:
+            out.append(LogIssue(topic, None, IssueKind.LOST, f"{where} counts {n} messages on {topic}, {got} were read; {n - got} lost"))
+        elif got > n:
+            out.append(LogIssue(topic, None, IssueKind.BAG_METADATA, f"{where} counts {n} messages on {topic}, {got} were read"))
+    unlisted = sorted(t for t in read if t not in bag.topic_counts)
+    if unlisted and bag.topic_counts:
+        out.append(LogIssue("", None, IssueKind.BAG_METADATA, f"{where} does not list the topics {', '.join(unlisted)} (read regardless)"))
+    return out
 
 
 # -- reading -----------------------------------------------------------------------------
@@ -280,7 +457,17 @@ class _Collector:
         self.frames: list[_FrameRef] = []
         self.bad_frames: dict[str, list[int]] = defaultdict(list)
         self.camera_infos: list[tuple[int, CameraInfo]] = []
+        # every topic that could serve a role (named, a common name, or of the role's type) -> its type;
+        # rows, frames and calibrations are kept per topic until topic_map chooses (select_topics)
+        self.candidates: dict[str, dict[str, str]] = defaultdict(dict)
+        self.frames_of: dict[str, list[_FrameRef]] = defaultdict(list)
+        self.bad_frames_of: dict[str, dict[str, list[int]]] = defaultdict(lambda: defaultdict(list))
+        self.camera_infos_of: dict[str, list[tuple[int, CameraInfo]]] = defaultdict(list)
+        self.channel_role: dict[int, str | None] = {}
+        self.key = ""  # rows key of the message being added: "role|topic"
         self.transforms: list[tuple[int, int, str, str, tuple, tuple]] = []
+        # /tf per edge: (first message index, first transform, moved): constant edges are mountings
+        self.tf_edges: dict[tuple[str, str], list] = {}
         self.channel_schema: dict[int, Schema] = {}
 
     def add(self, scanner: McapScanner, ch: Channel, msg: Message, loc: Location) -> None:
@@ -291,7 +478,9 @@ class _Collector:
         self.topic_first.setdefault(topic, msg.log_time)
         self.topic_last[topic] = msg.log_time
         self.sequences[ch.id].append(msg.sequence)
-        role = self.roles.get(topic)
+        if ch.id not in self.channel_role:
+            self.channel_role[ch.id] = self.roles.get(topic) or _candidate_role(topic, schema)
+        role = self.channel_role[ch.id]
         if role is None:
             return
         i = self.index[topic]
@@ -302,6 +491,8 @@ class _Collector:
         if dec is None:
             self.skipped[ch.id] += 1
             return
+        self.candidates[role][topic] = msgs.canonical_name(schema.name)
+        self.key = f"{role}|{topic}"
         try:
             m = dec(msg.data)
             getattr(self, f"_add_{role}")(ch, m, msg, loc, i, schema)
@@ -335,7 +526,7 @@ class _Collector:
     # per-role extraction: raw values in file order
 
     def _add_imu(self, ch, m, msg, loc, i, schema) -> None:
-        r = self.rows["imu"]
+        r = self.rows[self.key]
         r["i"].append(i)
         r["stamp"].append(_stamp_ns(m.header))
         r["log"].append(msg.log_time)
@@ -348,13 +539,13 @@ class _Collector:
         try:
             enc, w, h = _image_layout(kind, m)
         except _BadImage as exc:
-            self.bad_frames[str(exc)].append(i)
+            self.bad_frames_of[ch.topic][str(exc)].append(i)
             return
-        self.frames.append(_FrameRef(i, _stamp_ns(m.header), loc, ch.id, kind, enc, w, h, str(m.header.frame_id)))
-        self.rows["image"]["log"].append(msg.log_time)
+        self.frames_of[ch.topic].append(_FrameRef(i, _stamp_ns(m.header), loc, ch.id, kind, enc, w, h, str(m.header.frame_id)))
+        self.rows[self.key]["log"].append(msg.log_time)
 
     def _add_exposure(self, ch, m, msg, loc, i, schema) -> None:
-        r = self.rows["exposure"]
+        r = self.rows[self.key]
         r["i"].append(i)
         r["stamp"].append(_stamp_ns(m.header))
         r["log"].append(msg.log_time)
@@ -373,13 +564,25 @@ class _Collector:
         except InputError as exc:
             self.issues.append(LogIssue(ch.topic, i, IssueKind.CAMERA_INFO, f"unusable camera_info ({exc}); dropped", (i,)))
             return
-        self.camera_infos.append((i, info))
+        self.camera_infos_of[ch.topic].append((i, info))
 
     def _add_tf_static(self, ch, m, msg, loc, i, schema) -> None:
         for tf in m.transforms:
             tr, q = tf.transform.translation, tf.transform.rotation
             self.transforms.append((i, _stamp_ns(tf.header), str(tf.header.frame_id), str(tf.child_frame_id),
                                     (tr.x, tr.y, tr.z), (q.w, q.x, q.y, q.z)))  # ROS xyzw -> wxyz
+
+    def _add_tf(self, ch, m, msg, loc, i, schema) -> None:
+        for tf in m.transforms:
+            tr, q = tf.transform.translation, tf.transform.rotation
+            key = (str(tf.header.frame_id), str(tf.child_frame_id))
+            value = ((tr.x, tr.y, tr.z), (q.w, q.x, q.y, q.z))
+            edge = self.tf_edges.get(key)
+            if edge is None:
+                self.tf_edges[key] = [i, _stamp_ns(tf.header), value, False]
+            elif not edge[3] and value != edge[2]:
+                a, b = np.asarray(edge[2][1]), np.asarray(value[1])
+                edge[3] = bool(abs(abs(float(a @ b)) / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-300) - 1.0) > 1e-12)
 
     def _navsat(self, key: str, m, msg, i) -> None:
         r = self.rows[key]
@@ -393,7 +596,7 @@ class _Collector:
         r["frame_id"].append(m.header.frame_id)
 
     def _add_gnss(self, ch, m, msg, loc, i, schema) -> None:
-        self._navsat("gnss", m, msg, i)
+        self._navsat(self.key, m, msg, i)
 
     def _add_zenith_fix(self, ch, m, msg, loc, i, schema) -> None:
         self._navsat("zenith_fix", m, msg, i)
@@ -402,7 +605,7 @@ class _Collector:
         self._navsat("trajectory:" + ch.metadata.get("estimator", "unknown"), m, msg, i)
 
     def _add_baro(self, ch, m, msg, loc, i, schema) -> None:
-        r = self.rows["baro"]
+        r = self.rows[self.key]
         r["i"].append(i)
         r["stamp"].append(_stamp_ns(m.header))
         r["log"].append(msg.log_time)
@@ -410,7 +613,7 @@ class _Collector:
         r["frame_id"].append(m.header.frame_id)
 
     def _add_truth(self, ch, m, msg, loc, i, schema) -> None:
-        r = self.rows["truth"]
+        r = self.rows[self.key]
         r["i"].append(i)
         r["stamp"].append(_stamp_ns(m.header))
         r["log"].append(msg.log_time)
@@ -418,22 +621,57 @@ class _Collector:
         r["v"].append((p.x, p.y, p.z, v.x, v.y, v.z, q.w, q.x, q.y, q.z, ba.x, ba.y, ba.z, bg.x, bg.y, bg.z))
 
 
-def read_flight_log(source: str | os.PathLike | IO[bytes], *, topics: FlightLogTopics = DEFAULT_TOPICS) -> FlightLog:
+def _candidate_role(topic: str, schema: Schema | None) -> str | None:
+    """The role an unnamed topic could serve: a common name of the role, or a type some role may be found by."""
+    if schema is None:
+        return None
+    name = msgs.canonical_name(schema.name)
+    for role in topic_map.ROLES:
+        if name in _ACCEPTED.get(role, ()) and (topic in topic_map.ALIASES.get(role, ()) or role in topic_map.BY_TYPE):
+            return role
+    return None
+
+
+def _select_topics(col: _Collector, topics: FlightLogTopics) -> tuple[FlightLogTopics, dict[str, topic_map.TopicChoice]]:
+    """The topic serving each role (``topic_map.choose``); its rows become the role's, the other candidates go."""
+    choices: dict[str, topic_map.TopicChoice] = {}
+    used: dict[str, str] = {}
+    for role in ("image",) + tuple(r for r in _ACCEPTED if r != "image"):  # the image first: camera_info sits beside it
+        extra = topic_map.camera_info_siblings(used["image"]) if role == "camera_info" and "image" in used else ()
+        c = topic_map.choose(role, topics, col.candidates.get(role, {}), extra)
+        choices[role] = c
+        if c.topic is not None:
+            used[role] = c.topic
+    for key in [k for k in col.rows if "|" in k]:
+        role, topic = key.split("|", 1)
+        rows = col.rows.pop(key)
+        if used.get(role) == topic:
+            col.rows[role] = rows
+    col.frames = col.frames_of.get(used.get("image", ""), [])
+    col.bad_frames = col.bad_frames_of.get(used.get("image", ""), {})
+    col.camera_infos = col.camera_infos_of.get(used.get("camera_info", ""), [])
+    return replace(topics, **{r: t for r, t in used.items() if r != "trajectory"}), choices
+
+
+def read_flight_log(source: str | os.PathLike | IO[bytes], *, topics: FlightLogTopics = DEFAULT_TOPICS,
+                    body_frame: str | None = None, body_axes: str = "auto") -> FlightLog:
     """Read an MCAP flight log into typed streams; see docs/flight_log.md.
+
+    body_frame / body_axes: the tf frame taken as the vehicle body (default:
+    the root of the tree holding the IMU and the camera) and its axes ("frd",
+    "flu", or "auto" from its name); they set ``FlightLog.mounting``
+    (``tf_tree.body_mounting``).
 
     Reads everything readable and lists every problem in ``FlightLog.issues``
     (truncation, damaged bytes, missing topics, dropped or reordered samples,
     suspicious units). Raises ``InputError`` only when the source is not an
-    MCAP file at all (or cannot be opened). Frames stay in the file:
+    MCAP file at all (or cannot be opened), or a rosbag2 directory that
+    cannot be read as MCAP (``_Opener``: other storage, unusable metadata). Frames stay in the file:
     ``FlightLog.frames()`` decodes them one at a time.
     """
     opener = _Opener(source)
     col = _Collector(topics)
-    with opener.open() as (f, size):
-        scanner = McapScanner(f, size, opener.name)
-        for ch, msg, loc in scanner.messages():
-            col.add(scanner, ch, msg, loc)
-        scanner.finish()
+    scanner = _scan(opener, col)  # every part in order: one file, or a rosbag2 directory's .mcap files as one log
     issues: list[LogIssue] = list(scanner.issues) + col.issues
     for cid, n in sorted(col.skipped.items()):
         ch = scanner.channels[cid]
@@ -442,6 +680,7 @@ def read_flight_log(source: str | os.PathLike | IO[bytes], *, topics: FlightLogT
         issues.append(LogIssue(topic, idx[0], IssueKind.UNDECODABLE,
                                f"{len(idx)} messages do not decode with their schema ({checks.describe_indices(idx)}); dropped", tuple(idx)))
     issues += _sequence_gaps(scanner, col)
+    topics, topic_choices = _select_topics(col, topics)
 
     imu = _imu(col, topics.imu, issues)
     camera_info = _camera_info(col, topics.camera_info, issues)
@@ -457,11 +696,16 @@ def read_flight_log(source: str | os.PathLike | IO[bytes], *, topics: FlightLogT
     truth = _truth(col, topics.truth, scanner.metadata.get(TRUTH_METADATA, {}), issues)
 
     for role, consequence in _REQUIRED.items():
-        topic = getattr(topics, role)
-        if topic not in col.topic_count:
-            issues.append(LogIssue(topic, None, IssueKind.MISSING_TOPIC, f"topic {topic} is absent: {consequence}; its stream is empty"))
-    _check_mounting(transforms, imu, camera_info, frame_refs, topics, col, issues)
+        topic, choice = getattr(topics, role), topic_choices[role]
+        if choice.topic is None and topic not in col.topic_count:
+            issues.append(LogIssue(topic, None, IssueKind.MISSING_TOPIC, f"topic {topic} is absent: {consequence}; its stream is empty"
+                                   + (f" ({choice.reason})" if choice.reason.startswith("several") else "")))
+    for role, choice in topic_choices.items():
+        if role not in _REQUIRED and choice.reason.startswith("several"):
+            issues.append(LogIssue(getattr(topics, role), None, IssueKind.MISSING_TOPIC, f"no {role} stream: {choice.reason}"))
+    mounting = _mounting(transforms, imu, camera_info, frame_refs, topics, col, issues, body_frame, body_axes)
 
+    latency = _recorder_latency(col, topics, frame_refs)
     topic_infos = {
         t: TopicInfo(t, tuple(sorted(col.topic_schemas[t])), col.topic_count[t], col.topic_first.get(t), col.topic_last.get(t))
         for t in sorted(col.topic_count)
@@ -484,7 +728,24 @@ def read_flight_log(source: str | os.PathLike | IO[bytes], *, topics: FlightLogT
         issues=issues,
         frame_encodings=tuple(r.encoding for r in frame_refs),
         frame_source=_McapFrameSource(opener, frame_refs, schemas) if frame_refs else None,
+        mounting=mounting,
+        topic_choices=topic_choices,
+        recorder_latency_ms=latency,
+        bag=opener.bag,
     )
+
+
+def _recorder_latency(col: _Collector, topics: FlightLogTopics, frames: list[_FrameRef]) -> dict[str, tuple[float, float]]:
+    """topic -> (median, max) of log_time - stamp in ms, where that is a recorder's delay (``checks.is_recorder_latency``)."""
+    out = {}
+    pairs = {role: (_arrays(col, role)["stamp"], _arrays(col, role)["log"]) for role in ("imu", "exposure", "gnss", "baro", "truth")}
+    if frames and len(col.rows.get("image", {}).get("log", [])) == len(col.frames):
+        pairs["image"] = (np.array([r.t_ns for r in col.frames], np.int64), np.asarray(col.rows["image"]["log"], np.int64))
+    for role, (stamp, log_t) in pairs.items():
+        d = (log_t - stamp)[stamp != 0] if len(stamp) == len(log_t) else np.zeros(0)
+        if d.size and d.any() and checks.is_recorder_latency(d):
+            out[getattr(topics, role)] = (float(np.median(d)) / 1e6, float(d.max()) / 1e6)
+    return out
 
 
 def _arrays(col: _Collector, key: str) -> dict[str, np.ndarray]:
@@ -680,17 +941,50 @@ def _sequence_gaps(scanner: McapScanner, col: _Collector) -> list[LogIssue]:
     return out
 
 
-def _check_mounting(transforms, imu, info, frames, topics, col, issues) -> None:
-    if topics.tf_static not in col.topic_count:
-        return
-    have = {(t.parent, t.child) for t in transforms}
-    needed = []
-    cam = info.frame_id if info is not None else (frames[0].frame_id if frames else None)
-    if cam and cam != BODY_FRAME:
-        needed.append(cam)
-    if len(imu) and imu.frame_id != BODY_FRAME:
-        needed.append(imu.frame_id)
-    for child in needed:
-        if (BODY_FRAME, child) not in have:
-            issues.append(LogIssue(topics.tf_static, None, IssueKind.MISSING_TRANSFORM,
-                                   f"no static transform {BODY_FRAME}->{child}; the mounting of {child} is unknown"))
+def _tf_mountings(col: _Collector, topic: str, static: list[StaticTransform], issues: list[LogIssue]) -> list[StaticTransform]:
+    """/tf edges that never move (mountings some drivers publish there), for the mounting tree; /tf_static wins."""
+    have = {tf.child for tf in static}
+    out = []
+    for (parent, child), (i, t, (tr, q), moved) in sorted(col.tf_edges.items()):
+        if moved or child in have or parent == child:
+            continue
+        try:
+            qa = np.asarray(q, dtype=np.float64)
+            out.append(StaticTransform(parent, child, np.asarray(tr, dtype=np.float64), qa / np.linalg.norm(qa), t))
+        except (InputError, FloatingPointError, ValueError) as exc:
+            issues.append(LogIssue(topic, i, IssueKind.MISSING_TRANSFORM, f"unusable transform {parent}->{child} ({exc}); dropped", (i,)))
+    return out
+
+
+def _mounting(transforms, imu, info, frames, topics, col, issues, body_frame, body_axes) -> BodyMounting | None:
+    """The sensors' mounting through the tf tree, or None with a MISSING_TRANSFORM issue saying why."""
+    cam = info.frame_id if info is not None and info.frame_id else (frames[0].frame_id if frames else None)
+    if not len(imu) or not cam:
+        return None  # no sensor to mount (the missing topics are issues already)
+    tree = list(transforms) + _tf_mountings(col, topics.tf, transforms, issues)
+    if not tree and imu.frame_id != cam and topics.tf_static not in col.topic_count:
+        return None  # no transforms at all: the missing /tf_static is the issue
+    try:
+        mounting = tf_tree.body_mounting(tree, imu.frame_id, cam, body_frame=body_frame, body_axes=body_axes)
+    except InputError as exc:
+        moving = sorted(f"{p}->{c}" for (p, c), e in col.tf_edges.items() if e[3])
+        extra = f"; {topics.tf} edges that move (not mountings): {', '.join(moving[:5])}" if moving else ""
+        issues.append(LogIssue(topics.tf_static, None, IssueKind.MISSING_TRANSFORM, f"{exc}{extra}"))
+        return None
+    _check_body_axes(mounting, imu, topics, issues)
+    return mounting
+
+
+def _check_body_axes(mounting: BodyMounting, imu, topics, issues: list[LogIssue]) -> None:
+    """Flags a body frame whose named axes turn the mean specific force downwards (FLU taken for FRD or back).
+
+    A check, not a guess: the mounting is never flipped here. Any flight
+    averages the specific force to about +g upwards, i.e. -z in the FRD body.
+    """
+    f = np.median(imu.accel_body_m_s2 @ mounting.body_R_imu.T, axis=0)
+    if float(np.linalg.norm(f)) > 5.0 and f[2] > 0.7 * float(np.linalg.norm(f)):
+        other = "frd" if mounting.body_axes == "flu" else "flu"
+        issues.append(LogIssue(topics.imu, None, IssueKind.UNITS_SUSPECT,
+                               f"with body frame {mounting.body_frame!r} taken as {mounting.body_axes.upper()}, the median specific "
+                               f"force points down the body (+{f[2]:.1f} m/s^2 along FRD z): if that frame is {other.upper()}, "
+                               f"pass --body-axes {other}"))

@@ -60,6 +60,36 @@ Transform transform
     "tf2_msgs/msg/TFMessage": """\
 geometry_msgs/TransformStamped[] transforms
 """,
+    "geometry_msgs/msg/Pose": """\
+# A pose in free space: position and orientation.
+Point position
+Quaternion orientation
+""",
+    "geometry_msgs/msg/PoseWithCovariance": """\
+# A pose with its uncertainty. Row-major 6x6 covariance of
+# (x, y, z, rotation about X axis, rotation about Y axis, rotation about Z axis).
+Pose pose
+float64[36] covariance
+""",
+    "geometry_msgs/msg/Twist": """\
+# Velocity in free space: linear and angular parts.
+Vector3 linear
+Vector3 angular
+""",
+    "geometry_msgs/msg/TwistWithCovariance": """\
+# A twist with its uncertainty. Row-major 6x6 covariance of
+# (x, y, z, rotation about X axis, rotation about Y axis, rotation about Z axis).
+Twist twist
+float64[36] covariance
+""",
+    "nav_msgs/msg/Odometry": """\
+# An estimate of a position and velocity in free space.
+# The pose is in the frame header.frame_id; the twist in child_frame_id.
+std_msgs/Header header
+string child_frame_id
+geometry_msgs/PoseWithCovariance pose
+geometry_msgs/TwistWithCovariance twist
+""",
     "sensor_msgs/msg/Imu": """\
 # Accelerations in m/s^2 (not g), rotational velocity in rad/s.
 # A covariance of all zeros means unknown; element 0 = -1 means no estimate.
@@ -173,6 +203,7 @@ FLUID_PRESSURE = "sensor_msgs/msg/FluidPressure"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
 NAV_STATE = "starfusion_msgs/msg/NavState"
 EXPOSURE = "starfusion_msgs/msg/Exposure"
+ODOMETRY = "nav_msgs/msg/Odometry"
 
 _PRIMITIVES = {
     "bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16",

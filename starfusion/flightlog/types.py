@@ -10,6 +10,7 @@ the stated shapes, required values finite. Arrays are made read-only.
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any, Iterator, Protocol, Sequence
@@ -18,6 +19,7 @@ import numpy as np
 
 from starfusion.camera import MAX_LINE_TIME_S, CameraModel
 from starfusion.errors import InputError
+from starfusion.flightlog.rosbag2_dir import Rosbag2Metadata
 
 # camera_info channel metadata keys of the rolling shutter (docs/flight_log.md)
 ROLLING_SHUTTER_LINE_TIME_KEY = "starfusion.line_time_s"
@@ -49,6 +51,7 @@ class IssueKind(enum.StrEnum):
     MISSING_TRANSFORM = "missing_transform"
     TRANSFORM_CHANGED = "transform_changed"  # a static transform given twice with different values; the later wins
     SCHEMA_FALLBACK = "schema_fallback"  # file's schema text unparseable; built-in definition used
+    BAG_METADATA = "bag_metadata"  # rosbag2 metadata.yaml absent, unusable or disagreeing with the files (informational)
 
 
 # Kinds that mean data that was in the file did not reach the streams.
@@ -77,6 +80,7 @@ class FlightLogTopics:
     camera_info: str = "/star_camera/camera_info"
     exposure: str = "/star_camera/exposure"
     tf_static: str = "/tf_static"
+    tf: str = "/tf"  # mountings published there (constant edges) count as static
     gnss: str = "/gps/fix"
     baro: str = "/baro"
     truth: str = "/truth/state"
@@ -529,6 +533,47 @@ class FrameSource(Protocol):
     def read_frames(self, indices: Sequence[int]) -> Iterator[CameraFrame]: ...
 
 
+# The estimator's body axes are FRD (docs/conventions.md); a log's body frame may be FRD or FLU (REP 103).
+BODY_AXES = ("frd", "flu")
+FRD_R_FLU = np.diag([1.0, -1.0, -1.0])  # 180 deg about x: the same rotation both ways
+
+
+@dataclass(frozen=True, eq=False)
+class BodyMounting:
+    """The IMU's and the star camera's mounting, resolved through the log's tf tree.
+
+    body_frame: the log's frame taken as the vehicle body (``--body-frame``;
+    default the root of the tree holding both sensors). body_axes: that
+    frame's axes, "frd" or "flu". body_R_imu / body_R_cam: IMU and camera axes
+    -> the estimator's body, which is always FRD (docs/conventions.md):
+    ``body_R_x = frd_R_frame @ frame_R_x``. imu_chain / camera_chain: the
+    frames walked from body_frame to each sensor's frame. Translations (lever
+    arms) are not used.
+    """
+
+    body_frame: str
+    body_axes: str
+    body_R_imu: np.ndarray
+    body_R_cam: np.ndarray
+    imu_chain: tuple[str, ...] = ()
+    camera_chain: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.body_axes not in BODY_AXES:
+            raise InputError(f"BodyMounting.body_axes {self.body_axes!r}: pass one of {', '.join(BODY_AXES)}")
+        for name in ("body_R_imu", "body_R_cam"):
+            R = np.array(getattr(self, name), dtype=np.float64)
+            if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-9) or np.linalg.det(R) < 0:
+                raise InputError(f"BodyMounting.{name} must be a 3x3 rotation matrix")
+            R.setflags(write=False)
+            object.__setattr__(self, name, R)
+
+    @property
+    def frame_R_body(self) -> np.ndarray:
+        """The estimator's (FRD) body axes -> the axes of ``body_frame`` (identity for an FRD frame)."""
+        return FRD_R_FLU.copy() if self.body_axes == "flu" else np.eye(3)
+
+
 @dataclass(frozen=True)
 class TopicInfo:
     """A topic as found in the file: its message type(s) and how many messages were read."""
@@ -570,6 +615,10 @@ class FlightLog:
     frame_encodings: tuple[str, ...] = ()
     frame_source: FrameSource | None = field(default=None, repr=False)
     baro: BaroStream = field(default_factory=BaroStream.empty)
+    mounting: BodyMounting | None = None  # None: the tf tree does not place both sensors (see the issues)
+    topic_choices: dict[str, Any] = field(default_factory=dict)  # role -> topic_map.TopicChoice (what serves each stream, why)
+    bag: Rosbag2Metadata | None = None  # a rosbag2 directory's metadata.yaml (rosbag2_dir); None for a file
+    recorder_latency_ms: dict[str, tuple[float, float]] = field(default_factory=dict)  # topic -> (median, max) log_time - stamp
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "frame_times_ns", _times("FlightLog.frame_times_ns", self.frame_times_ns))
@@ -597,6 +646,22 @@ class FlightLog:
             raise InputError(f"{self.source}: frame {index} does not exist; the log has {self.n_frames} frames")
         i = index % self.n_frames
         return next(iter(self.frames(i, i + 1)))
+
+    def require_mounting(self) -> BodyMounting:
+        """``mounting``, or an InputError saying why the tf tree does not place the sensors and what to pass."""
+        if self.mounting is not None:
+            return self.mounting
+        why = [i.message for i in self.issues if i.kind == IssueKind.MISSING_TRANSFORM]
+        raise InputError(f"{self.source}: the sensors' mounting is unknown ({'; '.join(why) or 'no transforms'})")
+
+    @functools.cached_property
+    def imu_body(self) -> ImuStream:
+        """The IMU samples rotated into the estimator's FRD body (``mounting.body_R_imu``); what the estimator takes."""
+        R = self.require_mounting().body_R_imu
+        imu = self.imu
+        if np.array_equal(R, np.eye(3)):
+            return ImuStream(imu.t_ns, imu.accel_body_m_s2, imu.gyro_body_rad_s, "body")
+        return ImuStream(imu.t_ns, imu.accel_body_m_s2 @ R.T, imu.gyro_body_rad_s @ R.T, "body")
 
     def transform(self, parent: str, child: str) -> StaticTransform:
         """The static transform ``parent`` <- ``child``; raises InputError if the log has none."""

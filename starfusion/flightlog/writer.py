@@ -52,6 +52,11 @@ TRUTH_METADATA = "starfusion.truth"  # metadata record: run-level truth, JSON va
 SOURCE_METADATA = "starfusion.source"  # metadata record: the log an output was made from, and its issues
 _MAX_SOURCE_ISSUES = 50
 ESTIMATORS = ("online", "smoothed")
+ODOMETRY_TOPIC = "/starfusion/odometry"  # nav_msgs/Odometry, one topic per estimator: ODOMETRY_TOPIC/<estimator>
+EARTH_FRAME = "earth"  # REP 105: the Earth-fixed (ECEF) frame, parent of the map frame on /tf_static
+# Odometry covariance written where the estimate has none (attitude, velocity, angular rate): a variance so large
+# (1e6 rad^2, (1e3 m/s)^2) that a consumer weighting by it ignores the value. docs/flight_log.md
+UNKNOWN_VARIANCE = 1.0e6
 FRAME_FORMATS = ("raw", "png")  # sensor_msgs/Image (mono8/mono16) or CompressedImage (png)
 
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
@@ -151,6 +156,74 @@ class _Sink:
         self._raw.close()
 
 
+@dataclass(frozen=True)
+class MapFrame:
+    """A local ENU tangent frame (ROS ``map``, REP 105) at a geodetic origin: x east, y north, z up.
+
+    The axes are those of the ellipsoid's tangent plane at the origin, fixed to
+    the Earth: far from the origin the local "up" tilts away from z (about
+    0.54 arcmin per km, 0.9 deg per 100 km). ``ecef_R_map`` and ``origin_ecef_m`` make the
+    ``earth`` -> map transform (``v_ecef = ecef_R_map @ v_map + origin_ecef_m``).
+    """
+
+    name: str
+    latitude_deg: float
+    longitude_deg: float
+    height_m: float
+
+    def __post_init__(self) -> None:
+        if not self.name or self.name == EARTH_FRAME or any(c.isspace() for c in self.name):
+            raise InputError(f"map frame {self.name!r}: pass a non-empty frame name without spaces, not {EARTH_FRAME!r}")
+        lat, lon, h = float(self.latitude_deg), float(self.longitude_deg), float(self.height_m)
+        if not (math.isfinite(lat) and math.isfinite(lon) and math.isfinite(h) and abs(lat) <= 90.0 and abs(lon) <= 360.0):
+            raise InputError(f"map origin {lat}, {lon}, {h}: pass finite latitude (|lat| <= 90) and longitude in degrees "
+                             "and an ellipsoidal height in metres")
+        object.__setattr__(self, "latitude_deg", lat)
+        object.__setattr__(self, "longitude_deg", lon)
+        object.__setattr__(self, "height_m", h)
+
+    @classmethod
+    def at(cls, name: str, position_ecef_m) -> "MapFrame":
+        """The map frame whose origin is ``position_ecef_m`` (e.g. the first estimated position)."""
+        from starfusion import earth
+
+        lat, lon, h = earth.geodetic_from_ecef(_vec("map origin position_ecef_m", position_ecef_m))
+        return cls(name, float(lat), float(lon), float(h))
+
+    @property
+    def origin_ecef_m(self) -> np.ndarray:
+        from starfusion import earth
+
+        return np.asarray(earth.ecef_from_geodetic(self.latitude_deg, self.longitude_deg, self.height_m), dtype=np.float64)
+
+    @property
+    def ecef_R_map(self) -> np.ndarray:
+        from starfusion import earth
+
+        return np.asarray(earth.ecef_R_enu(self.latitude_deg, self.longitude_deg), dtype=np.float64)
+
+    def position_m(self, position_ecef_m) -> np.ndarray:
+        """An ECEF position in map coordinates (m)."""
+        return self.ecef_R_map.T @ (np.asarray(position_ecef_m, dtype=np.float64) - self.origin_ecef_m)
+
+    def static_transform(self, t_ns: int = 0) -> StaticTransform:
+        """``earth`` -> map: the map origin in ECEF and ``ecef_R_map``."""
+        return StaticTransform.from_rotation(EARTH_FRAME, self.name, self.ecef_R_map, self.origin_ecef_m, t_ns)
+
+    def channel_metadata(self) -> dict[str, str]:
+        o = self.origin_ecef_m
+        return {"map_frame": self.name, "map_parent_frame": EARTH_FRAME, "map_axes": "enu",
+                "map_origin_latitude_deg": repr(self.latitude_deg), "map_origin_longitude_deg": repr(self.longitude_deg),
+                "map_origin_height_m": repr(self.height_m), "map_origin_ecef_m": ",".join(repr(float(x)) for x in o)}
+
+
+def _rotation(name: str, R) -> np.ndarray:
+    m = np.asarray(R, dtype=np.float64)
+    if m.shape != (3, 3) or not np.all(np.isfinite(m)) or not np.allclose(m @ m.T, np.eye(3), atol=1e-6) or np.linalg.det(m) < 0:
+        raise InputError(f"{name}: pass a 3x3 rotation matrix")
+    return m
+
+
 @dataclass
 class _Channel:
     id: int
@@ -212,6 +285,7 @@ class FlightLogWriter:
         self._encoders: dict[str, Callable[[Any], bytes]] = {}
         self._channels: dict[tuple[str, str], _Channel] = {}
         self._closed = False
+        self._map: MapFrame | None = None  # write_map_frame: the frame odometry is written in
         self.write_metadata(RUN_METADATA, {"format_version": FORMAT_VERSION, "writer": f"starfusion {__version__}", **(metadata or {})})
 
     # -- plumbing ---------------------------------------------------------------------
@@ -504,20 +578,87 @@ class FlightLogWriter:
     # -- starfusion outputs -----------------------------------------------------------
 
     def write_fix(self, t_ns: int, latitude_deg: float, longitude_deg: float, altitude_m: float, covariance_enu_m2) -> None:
-        """One zenith fix on /starfusion/zenith_fix: astronomical lat/lon (deg), NaN altitude if none."""
+        """One zenith fix on /starfusion/zenith_fix: astronomical lat/lon (deg), NaN altitude if none.
+
+        status 0 (STATUS_FIX), service 0 (no GNSS constellation: a celestial fix)."""
         t = _t("zenith fix t_ns", t_ns)
         ch = self._channel(self.topics.zenith_fix, msgs.NAV_SAT_FIX, metadata={"latitude_kind": "astronomical"})
         self._write(ch, t, self._navsatfix(t, "star_camera", latitude_deg, longitude_deg, altitude_m, covariance_enu_m2, 0, 0, None))
 
     def write_trajectory_state(
-        self, t_ns: int, latitude_deg: float, longitude_deg: float, altitude_m: float, covariance_enu_m2, *, estimator: str
+        self, t_ns: int, latitude_deg: float, longitude_deg: float, altitude_m: float, covariance_enu_m2, *, estimator: str,
+        frame_id: str = "body",
     ) -> None:
-        """One estimated state on /starfusion/trajectory; ``estimator`` "online" or "smoothed" names the channel."""
+        """One estimated state on /starfusion/trajectory; ``estimator`` "online" or "smoothed" names the channel.
+
+        status 0 (STATUS_FIX), service 0 (no GNSS constellation: a celestial-inertial estimate)."""
         if estimator not in ESTIMATORS:
             raise InputError(f"estimator {estimator!r}: pass one of {ESTIMATORS}")
         t = _t("trajectory t_ns", t_ns)
         ch = self._channel(self.topics.trajectory, msgs.NAV_SAT_FIX, key=estimator, metadata={"estimator": estimator})
-        self._write(ch, t, self._navsatfix(t, "body", latitude_deg, longitude_deg, altitude_m, covariance_enu_m2, 0, 0, None))
+        self._write(ch, t, self._navsatfix(t, frame_id, latitude_deg, longitude_deg, altitude_m, covariance_enu_m2, 0, 0, None))
+
+    def write_map_frame(self, t_ns: int, map_frame: MapFrame) -> None:
+        """``earth`` -> ``map_frame.name`` on /tf_static (REP 105: earth is ECEF); once, before any odometry."""
+        if self._map is not None:
+            raise InputError(f"{self.name}: the map frame is written already ({self._map.name})")
+        self.write_static_transforms(_t("map frame t_ns", t_ns), [map_frame.static_transform(t_ns)])
+        self._map = map_frame
+
+    def write_odometry_state(
+        self, t_ns: int, position_ecef_m, ecef_R_body, cov_position_ecef_m2, velocity_ecef_m_s=None, *, estimator: str,
+        body_frame: str = "body", frame_R_body=None, cov_pose_ecef=None,
+    ) -> None:
+        """One estimated state as nav_msgs/Odometry on ``ODOMETRY_TOPIC/<estimator>`` (docs/flight_log.md).
+
+        Pose of ``body_frame`` in the map frame (``write_map_frame`` first):
+        position ENU, orientation ``map_R_ecef @ ecef_R_body @ frame_R_body.T``
+        (frame_R_body: the estimator's FRD body axes -> ``body_frame``'s axes,
+        default identity). Covariance 6x6 row-major (x, y, z, rotations about
+        X, Y, Z), in map axes: ``cov_pose_ecef`` (6x6, position then attitude,
+        ECEF axes; the estimator's joint marginal) when given, else the
+        position block from ``cov_position_ecef_m2`` with ``UNKNOWN_VARIANCE``
+        on the attitude diagonal. Twist in ``body_frame``: the velocity
+        relative to the Earth; angular rate 0; both with ``UNKNOWN_VARIANCE``
+        (the estimate carries no velocity covariance).
+        """
+        if estimator not in ESTIMATORS:
+            raise InputError(f"estimator {estimator!r}: pass one of {ESTIMATORS}")
+        m = self._map
+        if m is None:
+            raise InputError(f"{self.name}: write_map_frame before the first odometry state")
+        if not body_frame or body_frame == m.name:
+            raise InputError(f"body_frame {body_frame!r}: pass a frame name other than the map frame's")
+        from starfusion.strapdown import quat_wxyz_from_matrix
+
+        t = _t("odometry t_ns", t_ns)
+        p = _vec("position_ecef_m", position_ecef_m)
+        R = _rotation("ecef_R_body", ecef_R_body)
+        F = np.eye(3) if frame_R_body is None else _rotation("frame_R_body", frame_R_body)
+        c = _cov3("cov_position_ecef_m2", cov_position_ecef_m2)
+        map_R_ecef = m.ecef_R_map.T
+        if cov_pose_ecef is not None:
+            c6 = np.asarray(cov_pose_ecef, dtype=np.float64)
+            if c6.shape != (6, 6) or not np.all(np.isfinite(c6)):
+                raise InputError("cov_pose_ecef: pass a finite 6x6 covariance (position then attitude)")
+            T = np.kron(np.eye(2), map_R_ecef)
+            pose_cov = T @ c6 @ T.T
+        else:
+            pose_cov = np.diag([0.0, 0.0, 0.0, UNKNOWN_VARIANCE, UNKNOWN_VARIANCE, UNKNOWN_VARIANCE])
+            pose_cov[:3, :3] = map_R_ecef @ c @ map_R_ecef.T
+        pose_cov = 0.5 * (pose_cov + pose_cov.T)
+        twist_cov = np.diag([UNKNOWN_VARIANCE] * 6)
+        v_frame = np.zeros(3) if velocity_ecef_m_s is None else F @ R.T @ _vec("velocity_ecef_m_s", velocity_ecef_m_s)
+        ch = self._channel(f"{ODOMETRY_TOPIC}/{estimator}", msgs.ODOMETRY, key=estimator,
+                           metadata={"estimator": estimator, "child_frame_id": body_frame, **m.channel_metadata()})
+        self._write(ch, t, {
+            "header": self._header(t, m.name),
+            "child_frame_id": body_frame,
+            "pose": {"pose": {"position": _xyz(m.position_m(p)), "orientation": _ros_quat(quat_wxyz_from_matrix(map_R_ecef @ R @ F.T))},
+                     "covariance": [float(x) for x in pose_cov.ravel()]},
+            "twist": {"twist": {"linear": _xyz(v_frame), "angular": _xyz(np.zeros(3))},
+                      "covariance": [float(x) for x in twist_cov.ravel()]},
+        })
 
     # -- whole logs -------------------------------------------------------------------
 

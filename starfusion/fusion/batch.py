@@ -23,7 +23,7 @@ from starfusion.fusion.factors.imu_link import imu_factor
 from starfusion.fusion.fixes import FixBuilder, SpeedRate
 from starfusion.fusion.graph import KeyframeGraph
 from starfusion.fusion.imu_model import ImuModel
-from starfusion.fusion.types import KeyframeState, Trajectory
+from starfusion.fusion.types import KeyframeState, Trajectory, pose_cov_ecef
 from starfusion.fusion.variance import VarianceComponent, estimate_variance_component
 from starfusion.strapdown import so3_log
 
@@ -160,7 +160,7 @@ def smooth(graph: KeyframeGraph, fixes: FixBuilder, imu: ImuModel, config: Fusio
         states.append(KeyframeState(
             t_ns=graph.t[k], position_ecef_m=np.asarray(pose.translation()), velocity_ecef_m_s=np.asarray(values.atVector(V(k))),
             ecef_R_body=R, accel_bias_m_s2=bias.accelerometer(), gyro_bias_rad_s=bias.gyroscope(),
-            cov_position_ecef_m2=R @ cov[3:, 3:] @ R.T, frame_used=graph.frame_used[k]))
+            cov_position_ecef_m2=R @ cov[3:, 3:] @ R.T, frame_used=graph.frame_used[k], cov_pose_ecef=pose_cov_ecef(R, cov)))
     return (Trajectory.from_states("smoothed", states), so3_log(values.atRot3(M(n - 1)).matrix()),
             float(values.atVector(Z(n - 1))[0]), vehicle_accel)
 

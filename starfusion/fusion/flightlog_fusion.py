@@ -63,8 +63,9 @@ def fuse_flight_log(log, config: FusionConfig = FusionConfig(), *, smooth: bool 
     report; the command line prints them and records them in its output.
 
     Returns the result and the per-frame ``ZenithFix`` list (refused ones
-    carry their reason). on_state(t_ns, position_ecef_m, cov_ecef_m2): each
-    online state as it is estimated (``FusionOutput.online_state``).
+    carry their reason). on_state(t_ns, position_ecef_m, cov_ecef_m2,
+    ecef_R_body, velocity_ecef_m_s): each online state as it is estimated
+    (``FusionOutput.online_state``).
     gyro_motion / rolling_shutter False: the frames solved without the gyro's motion (point sources
     only, as before trails were solved) / with the camera taken as a global shutter; for comparison.
     """
@@ -80,7 +81,7 @@ def fuse_flight_log(log, config: FusionConfig = FusionConfig(), *, smooth: bool 
     camera = log.camera_info.to_camera_model()
     if not rolling_shutter:
         camera = replace(camera, line_time_s=0.0)
-    body_R_cam = log.transform("body", "star_camera").parent_R_child
+    body_R_cam = log.require_mounting().body_R_cam
     solver = default_solver() if solver is None else solver
     baro = baro_heights(log)
     if baro is None:
@@ -125,14 +126,14 @@ def fuse_flight_log(log, config: FusionConfig = FusionConfig(), *, smooth: bool 
         return trail_rate(frame.image, fix.stars, camera, exposure, *g)
 
     known = known_start_from_gnss(log) if start_from_gnss else None
-    result = run_fusion(log.imu, frame_t, observe, body_R_cam, config, baro=baro, smooth=smooth, known_start=known,
+    result = run_fusion(log.imu_body, frame_t, observe, body_R_cam, config, baro=baro, smooth=smooth, known_start=known,
                         flow=flow if config.use_star_flow else None, trail=trail if config.use_star_trails else None,
                         progress=progress, on_state=on_state)
     return result, fixes
 
 
 class FusionOutput:
-    """/starfusion/trajectory written as it is estimated (docs/flight_log.md).
+    """/starfusion/trajectory and /starfusion/odometry/<estimator> written as estimated (docs/flight_log.md).
 
     Each online state goes out when the estimator has it (the writer closes a
     chunk every second of flight time, so an interrupted run keeps all but
@@ -141,12 +142,31 @@ class FusionOutput:
     estimates) follow at the end. ``close(status)`` is safe after a failure:
     the file ends with a proper summary and says how the run ended.
     source_log: the ``FlightLog`` read from ``source``; its issues go into
-    the ``starfusion.source`` record.
+    the ``starfusion.source`` record, and its ``mounting`` names the body
+    frame (``body_frame``, ``frame_R_body``; default ``body``, FRD).
+    map_frame / map_origin: the Odometry's ENU tangent frame, on /tf_static
+    under ``earth``; its origin (lat deg, lon deg, ellipsoidal height m)
+    defaults to the first state written. odometry False: NavSatFix only.
     """
 
     def __init__(self, path, *, source: str = "", config: FusionConfig | None = None,
-                 estimators: tuple[str, ...] = ("online", "smoothed"), source_log=None):
-        from starfusion.flightlog.writer import FlightLogWriter
+                 estimators: tuple[str, ...] = ("online", "smoothed"), source_log=None,
+                 map_frame: str = "map", map_origin: tuple[float, float, float] | None = None,
+                 body_frame: str | None = None, frame_R_body=None, odometry: bool = True):
+        from starfusion.flightlog.writer import FlightLogWriter, MapFrame
+
+        mounting = getattr(source_log, "mounting", None)
+        self.body_frame = body_frame or (mounting.body_frame if mounting is not None else "body")
+        if frame_R_body is None and mounting is not None and body_frame in (None, mounting.body_frame):
+            frame_R_body = mounting.frame_R_body
+        self.frame_R_body = np.eye(3) if frame_R_body is None else np.asarray(frame_R_body, dtype=np.float64)
+        self.odometry = odometry
+        self.map_frame_name = map_frame
+        self.map_frame = MapFrame(map_frame, *map_origin) if map_origin is not None else None
+        if self.map_frame is None:
+            MapFrame(map_frame, 0.0, 0.0, 0.0)  # the name is checked before anything is written
+        if map_frame == self.body_frame:
+            raise InputError(f"map frame {map_frame!r} is the body frame's name: pass another map frame name")
 
         meta = {"source_log": str(source)}
         if config is not None:
@@ -157,15 +177,32 @@ class FusionOutput:
         if source_log is not None:  # the input's path and what its reader found (lost data, damage)
             self._out.write_source_metadata(source, source_log)
         self._done = False
+        self._map_written = False
 
-    def online_state(self, t_ns: int, position_ecef_m: np.ndarray, cov_position_ecef_m2: np.ndarray) -> None:
+    def online_state(self, t_ns: int, position_ecef_m: np.ndarray, cov_position_ecef_m2: np.ndarray,
+                     ecef_R_body: np.ndarray | None = None, velocity_ecef_m_s: np.ndarray | None = None, *,
+                     cov_pose_ecef: np.ndarray | None = None) -> None:
+        """One online state (``run_fusion``'s on_state); without ``ecef_R_body`` no Odometry is written for it."""
         if "online" in self.estimators:
-            self._state("online", t_ns, position_ecef_m, cov_position_ecef_m2)
+            self._state("online", t_ns, position_ecef_m, cov_position_ecef_m2, ecef_R_body, velocity_ecef_m_s, cov_pose_ecef)
 
-    def _state(self, name: str, t_ns: int, p_ecef: np.ndarray, cov_ecef: np.ndarray) -> None:
+    def _state(self, name: str, t_ns: int, p_ecef: np.ndarray, cov_ecef: np.ndarray, ecef_R_body=None,
+               velocity_ecef=None, cov_pose_ecef=None) -> None:
+        from starfusion.flightlog.writer import MapFrame
+
         lat, lon, h = earth.geodetic_from_ecef(np.asarray(p_ecef, dtype=np.float64))
         E = earth.ecef_R_enu(float(lat), float(lon))
-        self._out.write_trajectory_state(int(t_ns), float(lat), float(lon), float(h), E.T @ cov_ecef @ E, estimator=name)
+        self._out.write_trajectory_state(int(t_ns), float(lat), float(lon), float(h), E.T @ cov_ecef @ E, estimator=name,
+                                         frame_id=self.body_frame)
+        if self.odometry and ecef_R_body is not None:
+            if not self._map_written:
+                if self.map_frame is None:
+                    self.map_frame = MapFrame.at(self.map_frame_name, p_ecef)
+                self._out.write_map_frame(int(t_ns), self.map_frame)
+                self._map_written = True
+            self._out.write_odometry_state(int(t_ns), p_ecef, ecef_R_body, cov_ecef, velocity_ecef, estimator=name,
+                                           body_frame=self.body_frame, frame_R_body=self.frame_R_body,
+                                           cov_pose_ecef=cov_pose_ecef)
         self.written[name] += 1
 
     def finish(self, result: FusionResult) -> None:
@@ -173,7 +210,9 @@ class FusionOutput:
         traj = result.smoothed
         if traj is not None and "smoothed" in self.estimators:
             for i in range(len(traj)):
-                self._state("smoothed", traj.t_ns[i], traj.position_ecef_m[i], traj.cov_position_ecef_m2[i])
+                self._state("smoothed", traj.t_ns[i], traj.position_ecef_m[i], traj.cov_position_ecef_m2[i],
+                            traj.ecef_R_body[i], traj.velocity_ecef_m_s[i],
+                            None if traj.cov_pose_ecef is None else traj.cov_pose_ecef[i])
         mis = np.degrees(result.mount_misalignment_rad) * 3600
         self._out.write_metadata(RESULT_METADATA, {
             "status": "complete", "frames_used": str(result.frames_used),
@@ -201,13 +240,14 @@ class FusionOutput:
 
 
 def write_fusion_output(path, result: FusionResult, *, source: str = "", config: FusionConfig | None = None,
-                        estimators: tuple[str, ...] = ("online", "smoothed")) -> dict[str, int]:
-    """Write a finished result to ``path`` (see ``FusionOutput``); returns rows per estimator."""
-    with FusionOutput(path, source=source, config=config, estimators=estimators) as out:
+                        estimators: tuple[str, ...] = ("online", "smoothed"), **options) -> dict[str, int]:
+    """Write a finished result to ``path`` (see ``FusionOutput``, which takes ``options``); returns rows per estimator."""
+    with FusionOutput(path, source=source, config=config, estimators=estimators, **options) as out:
         if result.online is not None:
-            for i in range(len(result.online)):
-                out.online_state(result.online.t_ns[i], result.online.position_ecef_m[i],
-                                 result.online.cov_position_ecef_m2[i])
+            on = result.online
+            for i in range(len(on)):
+                out.online_state(on.t_ns[i], on.position_ecef_m[i], on.cov_position_ecef_m2[i], on.ecef_R_body[i],
+                                 on.velocity_ecef_m_s[i], cov_pose_ecef=None if on.cov_pose_ecef is None else on.cov_pose_ecef[i])
         out.finish(result)
     return {k: v for k, v in out.written.items() if v}
 

@@ -46,7 +46,7 @@ from starfusion.fusion.measurements.speed_change import OnlineSpeedChange
 from starfusion.fusion.measurements.zenith_fix import (STATE_COV_GYRO_BIAS, FixMeasurement, fix_point,
                                                         linearise_fix, predicted_fix_sigma_h, raw_fix_sigma_m)
 from starfusion.fusion.preintegration import predict_state
-from starfusion.fusion.types import FrameObservation, FusionWarning, KeyframeState, KnownState
+from starfusion.fusion.types import FrameObservation, FusionWarning, KeyframeState, KnownState, pose_cov_ecef
 from starfusion.fusion.variance import VarianceComponent, estimate_variance_component
 from starfusion.timeutil import NS_PER_S
 
@@ -446,7 +446,8 @@ class OnlineEstimator:
         self.graph.states.append(KeyframeState(
             t_ns=self.graph.t[k], position_ecef_m=np.asarray(pose.translation()), velocity_ecef_m_s=v, ecef_R_body=R,
             accel_bias_m_s2=bias.accelerometer(), gyro_bias_rad_s=bias.gyroscope(), cov_position_ecef_m2=cov_p,
-            frame_used=frame_used, mount_R_cam=Mh, baro_offset_m=z, bias_mean=np.r_[c.accelerometer(), c.gyroscope()]))
+            frame_used=frame_used, mount_R_cam=Mh, baro_offset_m=z, bias_mean=np.r_[c.accelerometer(), c.gyroscope()],
+            cov_pose_ecef=pose_cov_ecef(R, cov)))
 
     def _state_cov(self, k: int) -> np.ndarray | None:
         """Joint marginal covariance of keyframe k's pose, velocity, bias and mount (18 x 18), or None."""

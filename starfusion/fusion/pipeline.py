@@ -16,8 +16,9 @@ from starfusion.fusion.types import FrameObservation, FrameSource, FusionResult,
 from starfusion.strapdown import so3_log
 from starfusion.timeutil import format_utc_ns
 
-# on_state(t_ns, position_ecef_m, cov_position_ecef_m2): each online state as it is estimated
-StateSink = Callable[[int, np.ndarray, np.ndarray], None]
+# on_state(t_ns, position_ecef_m, cov_position_ecef_m2, ecef_R_body, velocity_ecef_m_s, *, cov_pose_ecef): each
+# online state as it is estimated
+StateSink = Callable[..., None]
 
 
 def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_nominal: np.ndarray,
@@ -125,7 +126,8 @@ def _no_start(frame_t: np.ndarray, inside: list[int], t_imu0: int, t_imu1: int) 
 def _emit(on_state: StateSink | None, est: OnlineEstimator) -> None:
     if on_state is not None:
         s = est.graph.states[-1]
-        on_state(s.t_ns, s.position_ecef_m, s.cov_position_ecef_m2)
+        on_state(s.t_ns, s.position_ecef_m, s.cov_position_ecef_m2, s.ecef_R_body, s.velocity_ecef_m_s,
+                 cov_pose_ecef=s.cov_pose_ecef)
 
 
 def _usable(obs: FrameObservation | None, warn: Callable[[str], None]) -> FrameObservation | None:

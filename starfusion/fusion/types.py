@@ -53,7 +53,9 @@ class KnownState:
 class KeyframeState:
     """The estimate at one keyframe, as written out (and, online, as the estimator goes on from it).
 
-    cov_position_ecef_m2: marginal of the position. mount_R_cam: the mount misalignment
+    cov_position_ecef_m2: marginal of the position. cov_pose_ecef: the 6x6 marginal of
+    position (m) and attitude (rad, small rotations about the ECEF axes), position first
+    (``pose_cov_ecef`` from GTSAM's Pose3 marginal). mount_R_cam: the mount misalignment
     (camera side); baro_offset_m: the barometer's height offset; bias_mean: the turn-on
     bias (Gauss-Markov model; zeros otherwise), accelerometer then gyro.
     """
@@ -69,6 +71,19 @@ class KeyframeState:
     mount_R_cam: np.ndarray = field(default_factory=lambda: np.eye(3))
     baro_offset_m: float = 0.0
     bias_mean: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    cov_pose_ecef: np.ndarray | None = None
+
+
+def pose_cov_ecef(ecef_R_body: np.ndarray, pose3_cov: np.ndarray) -> np.ndarray:
+    """GTSAM's Pose3 marginal (rotation then translation, body axes) -> position then attitude in ECEF axes.
+
+    Pose3's retraction perturbs both in the body frame (R Exp(dtheta), p + R dt), so both rotate by R.
+    """
+    T = np.kron(np.eye(2), ecef_R_body)
+    c = T @ np.asarray(pose3_cov, dtype=np.float64) @ T.T
+    order = [3, 4, 5, 0, 1, 2]
+    out = c[np.ix_(order, order)]
+    return 0.5 * (out + out.T)
 
 
 @dataclass(frozen=True)
@@ -84,6 +99,7 @@ class Trajectory:
     gyro_bias_rad_s: np.ndarray
     cov_position_ecef_m2: np.ndarray
     frame_used: np.ndarray  # bool: a solved frame at this keyframe
+    cov_pose_ecef: np.ndarray | None = None  # (N, 6, 6) position and attitude (KeyframeState), when every state has it
 
     def __len__(self) -> int:
         return len(self.t_ns)
@@ -104,6 +120,7 @@ class Trajectory:
             np.asarray([s.gyro_bias_rad_s for s in states]),
             np.asarray([s.cov_position_ecef_m2 for s in states]),
             np.asarray([s.frame_used for s in states], dtype=bool),
+            np.asarray([s.cov_pose_ecef for s in states]) if all(s.cov_pose_ecef is not None for s in states) else None,
         )
 
 

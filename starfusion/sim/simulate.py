@@ -158,7 +158,7 @@ def truth_at(log, t_ns: int) -> tuple[float, float, float, np.ndarray]:
     """Geodetic truth (lat_deg, lon_deg, height_m) nearest ``t_ns`` in a simulated log, and the
     true zenith in the camera frame (from the truth attitude and the log's body->star_camera)."""
     k = int(np.argmin(np.abs(log.truth.t_ns - int(t_ns))))
-    cam_R = log.truth.ecef_R_body[k] @ log.transform("body", "star_camera").parent_R_child
+    cam_R = log.truth.ecef_R_body[k] @ log.require_mounting().body_R_cam
     lat, lon, h = earth.geodetic_from_ecef(log.truth.position_ecef_m[k])
     up_cam = cam_R.T @ (earth.ecef_R_enu(lat, lon) @ np.array([0.0, 0.0, 1.0]))
     return float(lat), float(lon), float(h), up_cam
