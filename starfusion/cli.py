@@ -554,6 +554,9 @@ def _add_simulate(sub) -> None:
     p.add_argument("--frame-jitter-s", type=float, default=0.001)
     p.add_argument("--deflection-arcsec", default="0,0", help="deflection of the vertical xi(north),eta(east)")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--airframe-seed", type=int, default=None,
+                   help="draw the camera mount and the IMU's scale factors and axis misalignments from this seed "
+                        "instead: flights of one airframe (docs/sensors.md)")
     p.add_argument("--turbulence", choices=("calm", "light", "moderate", "severe"), default="calm",
                    help="Dryden turbulence (MIL-HDBK-1797) for the height and airspeed, and the vehicle's response "
                         "(small_drone, fixed_wing)")
@@ -592,6 +595,7 @@ def _cmd_simulate(args) -> int:
         deflection_eta_arcsec=eta, seed=args.seed, workers=args.workers, turbulence_m_s2=args.turbulence_m_s2,
         turbulence=args.turbulence, baro_rate_hz=args.baro_rate_hz, baro_noise_pa=args.baro_noise_pa,
         baro_offset_sigma_m=args.baro_offset_sigma_m, baro_drift_m_per_h=args.baro_drift_m_per_h,
+        airframe_seed=args.airframe_seed,
     )
     return _simulate_to(cfg, args.output)
 
@@ -687,6 +691,10 @@ def _fusion_args(p) -> None:
                    help="the camera's rotation between consecutive frames from the stars they share (default: on)")
     p.add_argument("--star-trails", action=argparse.BooleanOptionalAction, default=True,
                    help="the camera's rate during each exposure from its stars' smear (default: on)")
+    p.add_argument("--calibration", default=None, metavar="CAL.json",
+                   help="start from the calibration an earlier flight of this airframe saved (smooth "
+                        "--save-calibration): camera mount, the accelerometer bias's repeatable part, gyro scale and "
+                        "axis errors, line time (docs/fusion.md, 'Calibration carried between flights')")
     p.add_argument("--progress", action="store_true", help="progress on stderr")
     _add_output_format_options(p, odometry=True)
     _log_args(p)
@@ -700,7 +708,32 @@ def _fusion_config(args, **kw):
                         estimate_vehicle_accel=args.estimate_vehicle_accel,
                         keyframe_interval_s=args.keyframe_interval_s, bias_model=args.bias_model,
                         gyro_calibration=args.gyro_calibration, use_star_flow=args.star_flow,
-                        use_star_trails=args.star_trails, manoeuvre_bias_walk=args.manoeuvre_bias_walk, **kw)
+                        use_star_trails=args.star_trails, manoeuvre_bias_walk=args.manoeuvre_bias_walk,
+                        calibration=_calibration_arg(args), **kw)
+
+
+def _calibration_arg(args):
+    from starfusion.fusion.calibration import read_calibration
+
+    return read_calibration(args.calibration) if getattr(args, "calibration", None) else None
+
+
+def _save_calibration(args, result, log, saved) -> str:
+    """--save-calibration: the smoothed flight's calibration, with its source, the log's line time and --airframe."""
+    from dataclasses import replace
+
+    from starfusion.errors import InputError
+    from starfusion.fusion.calibration import write_prepared
+
+    if result.calibration is None:
+        saved.discard()
+        raise InputError("--save-calibration: the smoother gave no calibration (see the warnings); nothing was saved")
+    line_time = float(log.camera_info.line_time_s)  # the log's; a carried one where the log has none
+    if line_time == 0.0 and result.calibration.line_time_s is not None:
+        line_time = result.calibration.line_time_s
+    cal = replace(result.calibration, source=str(args.log), line_time_s=line_time,
+                  airframe=args.airframe if args.airframe is not None else result.calibration.airframe)
+    return f"; wrote {write_prepared(saved, cal)}"
 
 
 def _run_fusion_cmd(args, *, smooth: bool, estimators: tuple[str, ...], **kw) -> int:
@@ -708,7 +741,9 @@ def _run_fusion_cmd(args, *, smooth: bool, estimators: tuple[str, ...], **kw) ->
     from starfusion.outputs import DurableOutput
 
     cfg = _fusion_config(args, **kw)
-    output = DurableOutput(args.output, inputs=[args.log], format=args.format)
+    output = DurableOutput(args.output, inputs=[args.log, getattr(args, "calibration", None)], format=args.format)
+    saved = None if getattr(args, "save_calibration", None) is None else DurableOutput(
+        args.save_calibration, inputs=[args.log, args.calibration, args.output], option="--save-calibration")
     map_options = _map_options(args)
     log = _read_log(args.log, args)
     progress = (lambda m: print(m, file=sys.stderr, flush=True)) if args.progress else None
@@ -734,9 +769,10 @@ def _run_fusion_cmd(args, *, smooth: bool, estimators: tuple[str, ...], **kw) ->
                   file=sys.stderr)
         raise
     output.commit()
+    wrote_cal = _save_calibration(args, result, log, saved) if saved is not None else ""
     refused = [f for f in fixes if f is not None and not f.ok]
     rows = ", ".join(f"{n} {name}" for name, n in out.written.items())
-    print(f"wrote {args.output}: {rows} states; {fusion_summary(result)}; {len(refused)} frames refused")
+    print(f"wrote {args.output}: {rows} states; {fusion_summary(result)}; {len(refused)} frames refused{wrote_cal}")
     return _status_with_losses(0, (args.log, log))
 
 
@@ -749,6 +785,11 @@ def _add_smooth(sub) -> None:
         "covariances, and the online channel from the same run.",
     )
     _fusion_args(p)
+    p.add_argument("--save-calibration", default=None, metavar="CAL.json",
+                   help="write what this flight calibrated that outlives it (camera mount, accelerometer bias's "
+                        "repeatable part, gyro scale/axis errors, line time; each with its sigma) for the next "
+                        "flight's --calibration")
+    p.add_argument("--airframe", default=None, help="the airframe's name in the saved calibration")
     p.set_defaults(func=lambda a: _run_fusion_cmd(a, smooth=True, estimators=("online", "smoothed")))
 
 
@@ -846,9 +887,228 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _add_capture(sub) -> None:
+    p = sub.add_parser(
+        "capture",
+        help="record a ZWO ASI star camera's frames to an MCAP flight log and/or FITS files",
+        description="Capture RAW16 frames in snapshot mode, each stamped at mid-exposure (UTC from the host clock; "
+        "docs/live.md, 'Cameras'), to -o FRAMES.mcap (/star_camera/image, /star_camera/exposure, camera_info, the "
+        "sensor temperature in metadata; flushed frame by frame) and/or --folder DIR (FITS, DATE-OBS = mid-exposure). "
+        "Needs the ZWO ASI SDK library (ZWO_ASI_LIB=/path/to/libASICamera2.so). Runs until --frames, --duration-s "
+        "or Ctrl-C.",
+    )
+    p.add_argument("-o", "--output", default=None, help="MCAP flight log to write")
+    p.add_argument("--folder", default=None, help="write each frame as a FITS file in this folder (with or without -o)")
+    p.add_argument("--camera-index", type=int, default=0, help="which ZWO camera (default 0, the first)")
+    p.add_argument("--exposure-s", type=float, default=0.5, help="exposure time (default 0.5 s)")
+    p.add_argument("--gain", type=float, default=None, help="sensor gain, SDK units (default: the camera's current gain)")
+    p.add_argument("--offset", type=int, default=None, help="sensor offset, SDK units (default: unchanged)")
+    p.add_argument("--binning", type=int, default=1, help="1 (default), 2 (2x2), ... as the camera supports")
+    p.add_argument("--roi", default=None, metavar="X,Y,W,H",
+                   help="region of interest in binned pixels (W a multiple of 8, H of 2; default the whole sensor)")
+    p.add_argument("--target-temp-c", type=float, default=None, help="cooler set point, deg C (cooled cameras)")
+    p.add_argument("--interval-s", type=float, default=0.0, help="start exposures this far apart (default: back to back)")
+    until = p.add_mutually_exclusive_group()
+    until.add_argument("--frames", type=int, default=None, help="stop after N frames")
+    until.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--camera-file", default=None,
+                   help="camera JSON (docs/conventions.md) for camera_info: of the frames' size, or of the whole "
+                        "unbinned sensor (carried to --binning and --roi); its line_time_s goes into the stamp")
+    p.add_argument("--focal-px", type=float, default=None,
+                   help="without --camera-file: focal length in (binned) pixels for camera_info (else uncalibrated)")
+    p.add_argument("--start-latency-ms", type=float, default=0.0,
+                   help="the camera's measured delay from ASIStartExposure to the exposure's start (default 0)")
+    p.add_argument("--clock-source", default="auto",
+                   help="label of what disciplines the host clock (default auto: from chronyc / timedatectl)")
+    p.add_argument("--sdk-library", default=None, help="libASICamera2 to load (default: $ZWO_ASI_LIB, the usual places)")
+    p.add_argument("--frame-format", choices=FRAME_FORMATS, default="raw", help="sensor_msgs/Image or CompressedImage png")
+    p.add_argument("--quiet", action="store_true", help="no line per frame on stderr")
+    p.set_defaults(func=_cmd_capture)
+
+
+def _cmd_capture(args) -> int:
+    from starfusion.camera import CameraModel
+    from starfusion.errors import InputError
+    from starfusion.flightlog.writer import FlightLogWriter
+    from starfusion.live.asi import AsiCamera
+    from starfusion.live.capture import STAMP_METHOD, FitsFolder, capture_camera_info, fits_cards, record_frames
+    from starfusion.live.events import FrameEvent
+    from starfusion.timeutil import format_utc_ns
+
+    if not args.output and not args.folder:
+        raise InputError("pass -o FRAMES.mcap and/or --folder DIR: where the frames go")
+    roi = tuple(int(v) for v in _floats(args.roi, (4,), "--roi")) if args.roi else None
+    model = CameraModel.from_file(args.camera_file) if args.camera_file else None
+    output = _Durable(args.output, [args.camera_file], "the frames captured so far (a readable log)") if args.output else None
+    cam = AsiCamera(args.camera_index, exposure_s=args.exposure_s, gain=args.gain, offset=args.offset, binning=args.binning,
+                    roi=roi, target_temp_c=args.target_temp_c, interval_s=args.interval_s, frames=args.frames,
+                    start_latency_s=args.start_latency_ms / 1e3, library=args.sdk_library,
+                    clock_source=None if args.clock_source == "auto" else args.clock_source)
+    settings = cam.open()
+    try:
+        info, used, note = capture_camera_info(cam.width_px, cam.height_px, model=model, focal_px=args.focal_px,
+                                               binning=args.binning, roi_xy=cam.roi[:2], sensor_px=tuple(settings["sensor_px"]))
+        if used is not None:
+            cam.line_time_s = used.line_time_s
+            settings["line_time_s"] = used.line_time_s
+        print(f"{cam.camera_name}: {cam.width_px}x{cam.height_px} px, binning {args.binning}, {args.exposure_s:g} s, "
+              f"gain {settings['gain']}; host clock: {cam.clock_source} {cam.clock_detail}".rstrip(), file=sys.stderr)
+        if used is None:
+            print(f"warning: camera_info is {note}", file=sys.stderr)
+        folder = FitsFolder(args.folder, cards=fits_cards(settings)) if args.folder else None
+        meta = {**settings, "stamp": STAMP_METHOD, "clock_source": cam.clock_source, "clock_detail": cam.clock_detail,
+                "camera_info": note}
+
+        def progress(ev) -> None:
+            if isinstance(ev, FrameEvent):
+                if not args.quiet:
+                    f = ev.frame
+                    print(f"frame {f.index + 1}: {format_utc_ns(f.t_ns)}, {f.exposure_s:g} s, "
+                          f"{ev.sensor_temperature_c:.1f} C", file=sys.stderr, flush=True)
+            else:
+                print(f"{ev.source}: {ev.message}", file=sys.stderr, flush=True)
+
+        run = dict(folder=folder, camera_info=lambda w, h: info, frames=args.frames, duration_s=args.duration_s,
+                   metadata=meta, on_event=progress)
+        if output is not None:
+            with output as out, FlightLogWriter(out.prepare(), frame_format=args.frame_format) as writer:
+                summary = record_frames(cam, writer=writer, **run)
+        else:
+            summary = record_frames(cam, **run)
+    finally:
+        cam.stop()
+    where = " and ".join(x for x in (args.output, args.folder and f"{len(summary.fits_paths)} FITS files in {args.folder}") if x)
+    print(f"{summary.frames} frames in {summary.wall_s:.1f} s ({cam.frames_dropped} dropped, {cam.timeouts} timeouts, "
+          f"{cam.reconnects} reconnects) to {where}")
+    if summary.status == "failed" or (args.frames is not None and summary.frames < args.frames):
+        print(f"error: the capture ended early: {cam.error}", file=sys.stderr)
+        return EXIT_DATA_LOST
+    return 0
+
+
+def _add_live(sub) -> None:
+    p = sub.add_parser(
+        "live",
+        help="live navigation: sensors in, the online estimator at real time, GPS_INPUT / NMEA out, all recorded",
+        description="Runs the online estimator as samples arrive and sends its position at --out-rate-hz. "
+        "--replay plays a log's streams that no live source (--camera, --imu) replaces, at --speed x real time. "
+        "Ctrl-C ends the session cleanly; -o records the inputs and the online states (docs/live.md).",
+    )
+    p.add_argument("--replay", default=None, metavar="FLIGHT.mcap", help="play a recorded log as the sensors")
+    p.add_argument("--speed", type=float, default=1.0, help="replay speed, x real time (default 1)")
+    p.add_argument("--camera", default=None, metavar="asi[:INDEX]|sim|folder:DIR",
+                   help="the star camera: a ZWO ASI camera, the simulated flight's sky rendered live (with --replay), "
+                        "or frames other software writes to DIR")
+    p.add_argument("--camera-file", default=None, help="camera JSON (intrinsics) for a live camera (docs/conventions.md)")
+    p.add_argument("--imu", default=None, metavar="mavlink:CONNECTION",
+                   help="the autopilot's IMU and barometer over MAVLink (pymavlink connection string)")
+    p.add_argument("--raw-imu-scale", default=None, metavar="ACCEL,GYRO",
+                   help="RAW_IMU counts to m/s^2 and rad/s (ArduPilot: 0.00980665,0.001)")
+    p.add_argument("--mavlink-out", default=None, metavar="CONNECTION", help="send GPS_INPUT there (ArduPilot GPS_TYPE 14)")
+    p.add_argument("--nmea-out", default=None, metavar="udp:HOST:PORT|tcp:PORT|serial:DEV:BAUD",
+                   help="send GGA, RMC and GST there")
+    p.add_argument("--out-rate-hz", type=float, default=5.0, help="output rate (default 5 Hz)")
+    p.add_argument("--duration-s", type=float, default=None, help="end the session after this much wall time")
+    p.add_argument("-o", "--output", default=None, help="record the inputs and the online states to this MCAP")
+    p.add_argument("--imu-grade", choices=IMU_GRADES, default="tactical", help="the IMU's datasheet class (docs/sensors.md)")
+    p.add_argument("--json", action="store_true", help="print the session's report as JSON at the end")
+    _log_args(p)
+    p.set_defaults(func=_cmd_live)
+
+
+def _cmd_live(args) -> int:
+    from starfusion.errors import InputError
+    from starfusion.fusion import FusionConfig
+    from starfusion.live.estimator import LiveEstimator
+    from starfusion.live.session import LiveSession
+    from starfusion.live.setup import build_parts
+
+    if not args.out_rate_hz > 0:
+        raise InputError(f"--out-rate-hz {args.out_rate_hz}: pass a positive rate")
+    output = _Durable(args.output, [args.replay], "the session so far") if args.output else None
+    parts = build_parts(replay=args.replay, speed=args.speed, camera=args.camera, camera_file=args.camera_file,
+                        imu=args.imu, raw_imu_scale=args.raw_imu_scale, mavlink_out=args.mavlink_out,
+                        nmea_out=args.nmea_out, out_rate_hz=args.out_rate_hz,
+                        read_options=_read_options(args) if args.replay else None)
+    for note in parts.notes:
+        print(f"note: {note}", file=sys.stderr)
+    say = lambda m: print(m, file=sys.stderr, flush=True)  # noqa: E731
+    from starfusion.live.solver_pool import SolverProcess
+
+    pool = SolverProcess(parts.camera, parts.body_R_cam)
+    parts.closers.append(pool.close)
+    import time
+
+    # before the sources start: the first frame would wait ~10 s for the star database and catalogue
+    pool.warm_up(parts.replay.t0_ns if parts.replay is not None else time.time_ns())
+    est = LiveEstimator(FusionConfig(imu_grade=args.imu_grade), parts.camera, parts.body_R_cam, warn=say, solve=pool.solve)
+    record = _live_record(output.output.prepare(), args, parts) if output is not None else None
+    session = LiveSession(est, parts.sources, parts.sinks, out_rate_hz=args.out_rate_hz, record=record,
+                          wall_of=parts.wall_of, say=say, imu_source=parts.imu_source)
+    try:
+        if output is not None:
+            with output:  # Ctrl-C ends a session normally (LiveSession.run): the record is committed
+                try:
+                    report = session.run(args.duration_s)
+                    record.writer.write_metadata(LIVE_REPORT_METADATA, _live_summary_record(report))
+                finally:
+                    record.close("complete")
+        else:
+            report = session.run(args.duration_s)
+    finally:
+        parts.close()
+    summary = {"states": report.states, "outputs": report.outputs, "valid_outputs": report.valid_outputs,
+               "frames": report.frames, "latency": report.latency.to_dict(), "events": report.events[-20:]}
+    if report.last_state is not None and report.last_state.valid:
+        st = report.last_state
+        summary["last"] = {"t_ns": st.t_ns, "latitude_deg": st.latitude_deg, "longitude_deg": st.longitude_deg,
+                           "altitude_m": st.altitude_m, "horizontal_sigma_m": st.horizontal_sigma_m}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        lat = summary["latency"]
+        f, o = lat["frame_to_state"], lat["imu_to_output"]
+        print(f"live: {report.states} states, {report.valid_outputs}/{report.outputs} outputs valid; frames "
+              + ", ".join(f"{n} {k}" for k, n in report.frames.items() if n)
+              + (f"; latency frame->state median {f['median_s']:.3f} s (95th {f['p95_s']:.3f}, max {f['max_s']:.3f})"
+                 if f["n"] else "")
+              + (f", IMU->output median {o['median_s']:.3f} s (95th {o['p95_s']:.3f})" if o["n"] else "")
+              + (f"; wrote {args.output}" if args.output else ""))
+    return 0
+
+
+LIVE_REPORT_METADATA = "starfusion_live.report"  # the record's metadata: frames by outcome, latencies, events
+
+
+def _live_summary_record(report) -> dict[str, str]:
+    out = {f"frames.{k}": str(n) for k, n in report.frames.items()}
+    out.update({"states": str(report.states), "outputs": str(report.outputs), "valid_outputs": str(report.valid_outputs)})
+    for name, stats in report.latency.to_dict().items():
+        out.update({f"latency.{name}.{k}": f"{v:.4f}" if isinstance(v, float) else str(v) for k, v in stats.items()})
+    out["events"] = json.dumps(report.events[-50:])
+    return out
+
+
+def _live_record(path, args, parts):
+    """The session's record: the run's format (docs/flight_log.md) with the inputs beside the online states."""
+    import time
+
+    import numpy as np
+
+    from starfusion.flightlog import CameraInfo, StaticTransform
+    from starfusion.fusion.flightlog_fusion import FusionOutput
+
+    out = FusionOutput(path, source=args.replay or "live", estimators=("online",))
+    t0 = parts.replay.t0_ns if parts.replay is not None else time.time_ns()
+    out.writer.write_camera_info(t0, CameraInfo.from_camera_model(parts.camera))
+    out.writer.write_static_transforms(t0, [StaticTransform.from_rotation("body", "star_camera", parts.body_R_cam),
+                                            StaticTransform.from_rotation("body", "imu", np.eye(3))])
+    return out
+
+
 COMMANDS: tuple[Callable, ...] = (
     _add_zenith, _add_fix, _add_calibrate, _add_solver_db, _add_simulate, _add_fix_log, _add_smooth, _add_run, _add_evaluate,
-    _add_log_info, _add_demo,
+    _add_log_info, _add_demo, _add_capture, _add_live,
 )
 
 

@@ -81,7 +81,7 @@ def camera_motion(log, frame, body_R_cam: np.ndarray):
     exposure = frame.exposure_s if np.isfinite(frame.exposure_s) and frame.exposure_s > 0 else _DEFAULT_EXPOSURE_S
     imu = log.imu_body
     t_mid = int(frame.t_ns)
-    half_ns = int(_MOTION_WINDOW_EXPOSURES * 0.5 * exposure * NS_PER_S)
+    half_ns = int(MOTION_WINDOW_EXPOSURES * 0.5 * exposure * NS_PER_S)
     lo = np.searchsorted(imu.t_ns, t_mid - half_ns)
     hi = np.searchsorted(imu.t_ns, t_mid + half_ns, side="right")
     if hi - lo < 5:
@@ -161,7 +161,7 @@ def gyro_path_cam_rad(t_s: np.ndarray, w_cam_rad_s: np.ndarray, exposure_s: floa
 
 # The rate's fit spans this many exposures: longer averages the gyro's noise down, shorter follows
 # gusts (flight in gusts, 0.5 s exposures: fixes of still frames 17 m RMS at 2x, 28 m at 4x).
-_MOTION_WINDOW_EXPOSURES = 2.0
+MOTION_WINDOW_EXPOSURES = 2.0
 
 
 def frame_options(log, t_ns: int, options: FixOptions) -> FixOptions:

@@ -12,11 +12,12 @@ to crawl here: its damping fights the weakly observable bias/position mode.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Callable
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, M, V, X, Z
+from gtsam.symbol_shorthand import B, C, M, V, X, Z
 
 from starfusion.fusion.config import GN_CONVERGED_M, GN_COST_RTOL, GN_ITERATIONS, GN_STEP_SCALES, FusionConfig
 from starfusion.fusion.factors.imu_link import imu_factor
@@ -119,10 +120,25 @@ def vehicle_accel_from_residuals(graph: KeyframeGraph, keyframes: list[int], val
     return estimate_variance_component(*np.array(rows).T) if rows else None
 
 
+@dataclass(frozen=True)
+class SmoothedCalibration:
+    """The calibration states at the flight's end with their marginals from the final QR elimination.
+
+    mount_cov_rad2: M(n-1) (camera side). accel_bias_m_s2 / accel_bias_cov_m2_s4: the accelerometer
+    part of B(n-1), or of the turn-on bias C(n-1) in the Gauss-Markov model.
+    """
+
+    mount_rad: np.ndarray
+    mount_cov_rad2: np.ndarray
+    accel_bias_m_s2: np.ndarray
+    accel_bias_cov_m2_s4: np.ndarray
+
+
 def smooth(graph: KeyframeGraph, fixes: FixBuilder, imu: ImuModel, config: FusionConfig, values: gtsam.Values,
-           warn: Callable[[str], None]) -> tuple[Trajectory, np.ndarray, float, VarianceComponent | None]:
+           warn: Callable[[str], None]) -> tuple[Trajectory, np.ndarray, float, VarianceComponent | None,
+                                                 SmoothedCalibration]:
     """The whole flight smoothed from ``values`` -> (trajectory, mount misalignment rotvec, baro offset m,
-    the vehicle acceleration from the residuals or None)."""
+    the vehicle acceleration from the residuals or None, the calibration states with their marginals)."""
     n = len(graph)
     imu.calibrate(None, force=True)  # the whole flight's gyro calibration
     keep_walk = config.bias_walk_in_manoeuvres == "both"
@@ -161,8 +177,13 @@ def smooth(graph: KeyframeGraph, fixes: FixBuilder, imu: ImuModel, config: Fusio
             t_ns=graph.t[k], position_ecef_m=np.asarray(pose.translation()), velocity_ecef_m_s=np.asarray(values.atVector(V(k))),
             ecef_R_body=R, accel_bias_m_s2=bias.accelerometer(), gyro_bias_rad_s=bias.gyroscope(),
             cov_position_ecef_m2=R @ cov[3:, 3:] @ R.T, frame_used=graph.frame_used[k], cov_pose_ecef=pose_cov_ecef(R, cov)))
-    return (Trajectory.from_states("smoothed", states), so3_log(values.atRot3(M(n - 1)).matrix()),
-            float(values.atVector(Z(n - 1))[0]), vehicle_accel)
+    mount = so3_log(values.atRot3(M(n - 1)).matrix())
+    bias_key = C(n - 1) if values.exists(C(n - 1)) else B(n - 1)
+    bias_cov = marginal_cov(bias_key)  # accelerometer then gyro (ConstantBias's tangent)
+    calibration = SmoothedCalibration(mount, marginal_cov(M(n - 1)), values.atConstantBias(bias_key).accelerometer(),
+                                      bias_cov[:3, :3])
+    return (Trajectory.from_states("smoothed", states), mount, float(values.atVector(Z(n - 1))[0]), vehicle_accel,
+            calibration)
 
 
-__all__ = ["gauss_newton", "rebuilt_graph", "smooth", "vehicle_accel_from_residuals"]
+__all__ = ["SmoothedCalibration", "gauss_newton", "rebuilt_graph", "smooth", "vehicle_accel_from_residuals"]

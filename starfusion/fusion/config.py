@@ -12,9 +12,13 @@ Every sigma is 1-sigma.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
+from typing import TYPE_CHECKING
 
 from starfusion.errors import InputError
+
+if TYPE_CHECKING:
+    from starfusion.fusion.calibration import Calibration
 
 COUPLINGS = ("tight", "loose")
 BIAS_MODELS = ("random_walk", "gauss_markov")
@@ -148,6 +152,10 @@ class FusionConfig:
     no_baro_height_sigma_m: float = 300.0
     fixed_lag_s: float = 0.0  # > 0: gtsam's IncrementalFixedLagSmoother over this many seconds online
     speed_change_floor_m_s2: float = 0.05  # smaller changes of speed stay in the fixes' noise
+    # a calibration carried from an earlier flight of the airframe (fusion.calibration; None: the datasheet's)
+    calibration: "Calibration | None" = None
+    mount_stability_arcsec: float = 20.0  # the mount's shift between flights, per axis: widens the carried mount
+    gyro_stability_ppm: float = 200.0  # the gyro scale/axis errors' change between flights: widens the carried ones
     ablations: Ablations = field(default_factory=Ablations)
     # resolved from "auto" (not arguments)
     calibrates_gyro: bool = field(init=False)
@@ -168,6 +176,20 @@ class FusionConfig:
                   "mount_sigma_deg", "initial_velocity_sigma_m_s", "huber_k", "speed_change_floor_m_s2")
         if not (self.fixed_lag_s >= 0):
             raise InputError(f"fixed_lag_s={self.fixed_lag_s}: pass 0 (full iSAM2) or a lag in seconds")
+        for name in ("mount_stability_arcsec", "gyro_stability_ppm"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and 0 <= v < math.inf):
+                raise InputError(f"FusionConfig.{name}={v!r}: pass a finite number >= 0")
+        if self.calibration is not None:
+            from starfusion.fusion.calibration import Calibration
+
+            if not isinstance(self.calibration, Calibration):
+                raise InputError(f"calibration={self.calibration!r}: pass a starfusion.fusion.calibration.Calibration "
+                                 "(read_calibration(path)) or None")
+            if self.calibration.imu_grade != self.imu_grade:
+                raise InputError(f"the calibration ({self.calibration.label}) is of a {self.calibration.imu_grade} IMU, "
+                                 f"this run's imu_grade is {self.imu_grade}: pass --imu-grade "
+                                 f"{self.calibration.imu_grade} (the same IMU) or a calibration of this one")
         from starfusion.sim.imu import imu_grade
 
         grade = imu_grade(self.imu_grade)
@@ -181,8 +203,10 @@ class FusionConfig:
     def as_metadata(self) -> dict[str, str]:
         """Every setting as flat ``config.NAME`` / ``config.ablations.NAME`` strings (output metadata)."""
         out = {}
-        for k, v in asdict(self).items():
-            if isinstance(v, dict):
+        for k, v in asdict(replace(self, calibration=None)).items():
+            if k == "calibration":
+                out["config.calibration"] = "None" if self.calibration is None else self.calibration.label
+            elif isinstance(v, dict):
                 out.update({f"config.{k}.{kk}": str(vv) for kk, vv in v.items()})
             else:
                 out[f"config.{k}"] = str(v)

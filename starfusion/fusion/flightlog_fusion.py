@@ -69,9 +69,6 @@ def fuse_flight_log(log, config: FusionConfig = FusionConfig(), *, smooth: bool 
     gyro_motion / rolling_shutter False: the frames solved without the gyro's motion (point sources
     only, as before trails were solved) / with the camera taken as a global shutter; for comparison.
     """
-    from starfusion.fix import FixOptions, default_solver, zenith_fix
-    from starfusion.logfix import camera_motion, frame_options
-
     if log.camera_info is None:
         raise InputError("the log has no /star_camera/camera_info: the camera intrinsics are needed")
     if len(log.imu) < 2:
@@ -79,57 +76,111 @@ def fuse_flight_log(log, config: FusionConfig = FusionConfig(), *, smooth: bool 
     if log.n_frames == 0:
         raise InputError("the log has no /star_camera/image frames: nothing to fix the position with")
     camera = log.camera_info.to_camera_model()
+    camera = _carried_line_time(camera, config)
     if not rolling_shutter:
         camera = replace(camera, line_time_s=0.0)
     body_R_cam = log.require_mounting().body_R_cam
-    solver = default_solver() if solver is None else solver
     baro = baro_heights(log)
     if baro is None:
         warnings.warn("the log has no /baro: the height is held only by a weak prior (stars and IMU give none)",
                       stacklevel=2)
     frame_t = np.asarray(log.frame_times_ns, dtype=np.int64)
-    fixes: list = [None] * len(frame_t)
-    last_frame: dict = {}  # the frame observe() read last, for its trails (step() follows observe())
+    frames = FrameSolver(camera, body_R_cam, log, solver=solver, gyro_motion=gyro_motion)
 
     def observe(i: int, up_cam: np.ndarray | None) -> FrameObservation | None:
-        frame = log.frame(i)
-        last_frame.clear()
-        last_frame[i] = frame
+        return frames.observe(i, log.frame(i), up_cam)
+
+    known = known_start_from_gnss(log) if start_from_gnss else None
+    result = run_fusion(log.imu_body, frame_t, observe, body_R_cam, config, baro=baro, smooth=smooth, known_start=known,
+                        flow=frames.flow if config.use_star_flow else None,
+                        trail=frames.trail if config.use_star_trails else None,
+                        progress=progress, on_state=on_state)
+    return result, [frames.fixes.get(i) for i in range(len(frame_t))]
+
+
+def _carried_line_time(camera, config: FusionConfig):
+    """The camera with the calibration's rolling-shutter line time where the log's camera_info has none (0);
+    a log that has one keeps it (said where the two differ)."""
+    cal = config.calibration
+    if cal is None or cal.line_time_s is None or cal.line_time_s == camera.line_time_s:
+        return camera
+    if camera.line_time_s == 0.0:
+        warnings.warn(f"the log's camera_info has no rolling-shutter line time: the calibration's "
+                      f"{cal.line_time_s * 1e6:.3f} us per row is used ({cal.label})", stacklevel=3)
+        return replace(camera, line_time_s=cal.line_time_s)
+    warnings.warn(f"the log's camera_info line time {camera.line_time_s * 1e6:.3f} us per row differs from the "
+                  f"calibration's {cal.line_time_s * 1e6:.3f} us; the log's is used", stacklevel=3)
+    return camera
+
+
+class FrameSolver:
+    """Frames to the estimator's observations: each plate-solved with the gyro's motion over its exposure,
+    star flow between two solved frames, the rate from one frame's trails (``run_fusion``'s observe, flow,
+    trail).
+
+    sensors: what the frames are solved with, a ``FlightLog`` or anything with its ``imu_body``, ``baro``
+    and ``gnss`` streams around the frames (the live session's recent samples). ``fixes``: frame index ->
+    ``ZenithFix`` (refused ones carry their reason).
+    """
+
+    def __init__(self, camera, body_R_cam: np.ndarray, sensors, *, solver=None, gyro_motion: bool = True):
+        from starfusion.fix import default_solver
+
+        self.camera = camera
+        self.body_R_cam = np.asarray(body_R_cam, dtype=np.float64)
+        self.sensors = sensors
+        self.solver = default_solver() if solver is None else solver
+        self.gyro_motion = gyro_motion
+        self.fixes: dict[int, object] = {}
+        self._last_frame: dict = {}  # the frame observe() read last, for its trails (step() follows observe())
+
+    def observe(self, i: int, frame, up_cam: np.ndarray | None) -> FrameObservation | None:
+        """Plate-solve frame i (``up_cam``: the estimate's vertical, for refraction; None before the first)."""
+        from starfusion.fix import FixOptions, zenith_fix
+        from starfusion.logfix import camera_motion, frame_options
+
         up = np.array([0.0, 0.0, 1.0]) if up_cam is None else up_cam
-        fix = zenith_fix(frame.image, frame.t_ns, camera, up_cam=up, solver=solver,
+        log = self.sensors
+        fix = zenith_fix(frame.image, frame.t_ns, self.camera, up_cam=up, solver=self.solver,
                          options=frame_options(log, frame.t_ns, FixOptions()),
-                         motion=camera_motion(log, frame, body_R_cam) if gyro_motion else None)
-        fixes[i] = fix
+                         motion=camera_motion(log, frame, self.body_R_cam) if self.gyro_motion else None)
+        return self.observed(i, frame, fix)
+
+    def observed(self, i: int, frame, fix) -> FrameObservation | None:
+        """Frame i's fix (made here by ``observe``, or elsewhere: a live session's solver process) kept for
+        its flow and trails, as an observation (None: refused)."""
+        self._last_frame.clear()
+        self._last_frame[i] = frame
+        self.fixes[i] = fix
         if not fix.ok or fix.ecef_R_cam is None:
             return None
         exposure = frame.exposure_s if np.isfinite(frame.exposure_s) else 0.5
         return FrameObservation(int(frame.t_ns), fix.ecef_R_cam, fix.attitude_cov_cam_rad2, exposure, fix.stars_matched)
 
-    def flow(i_prev: int, i: int, prev_R_cur_pred: np.ndarray):
+    def flow(self, i_prev: int, i: int, prev_R_cur_pred: np.ndarray):
         from starfusion.fusion.measurements.star_flow import star_flow
 
-        a, b = fixes[i_prev], fixes[i]
+        a, b = self.fixes.get(i_prev), self.fixes.get(i)
         if a is None or b is None or a.stars is None or b.stars is None:
             return None
-        return star_flow(a.stars, b.stars, camera, prev_R_cur_pred)
+        return star_flow(a.stars, b.stars, self.camera, prev_R_cur_pred)
 
-    def trail(i: int, guess):
+    def trail(self, i: int, guess):
         from starfusion.fusion.measurements.star_trail import trail_rate
 
-        frame, fix = last_frame.get(i), fixes[i]
+        frame, fix = self._last_frame.get(i), self.fixes.get(i)
         if frame is None or fix is None or fix.stars is None:
             return None
         exposure = frame.exposure_s if np.isfinite(frame.exposure_s) else 0.5
         g = guess(exposure)
         if g is None:
             return None
-        return trail_rate(frame.image, fix.stars, camera, exposure, *g)
+        return trail_rate(frame.image, fix.stars, self.camera, exposure, *g)
 
-    known = known_start_from_gnss(log) if start_from_gnss else None
-    result = run_fusion(log.imu_body, frame_t, observe, body_R_cam, config, baro=baro, smooth=smooth, known_start=known,
-                        flow=flow if config.use_star_flow else None, trail=trail if config.use_star_trails else None,
-                        progress=progress, on_state=on_state)
-    return result, fixes
+    def forget_before(self, i: int) -> None:
+        """Drop the fixes of frames before ``i`` (a live session keeps only what star flow may still pair)."""
+        for j in [j for j in self.fixes if j < i]:
+            del self.fixes[j]
 
 
 class FusionOutput:
@@ -178,6 +229,11 @@ class FusionOutput:
             self._out.write_source_metadata(source, source_log)
         self._done = False
         self._map_written = False
+
+    @property
+    def writer(self):
+        """The ``FlightLogWriter`` underneath (a live session records its inputs through it too)."""
+        return self._out
 
     def online_state(self, t_ns: int, position_ecef_m: np.ndarray, cov_position_ecef_m2: np.ndarray,
                      ecef_R_body: np.ndarray | None = None, velocity_ecef_m_s: np.ndarray | None = None, *,

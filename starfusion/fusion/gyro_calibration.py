@@ -49,6 +49,7 @@ class GyroScaleEstimate:
     sigma: np.ndarray
     mount_rad: np.ndarray  # the gyro-to-camera rotation the stars see (mount + the gyro's antisymmetric axis error)
     intervals: int
+    cov: np.ndarray | None = None  # the 6 parameters' covariance (``sigma`` its diagonal's roots)
 
     def correct(self, w_rad_s: np.ndarray) -> np.ndarray:
         """The rate with S removed (bias left in; first order: (I + S)^-1 ~ I - S, S < 1 % leaves < 1e-4 of it)."""
@@ -202,6 +203,18 @@ class GyroScaleCalibrator:
         L, lower = cho_factor(self.N, lower=True)
         x = self.x = cho_solve((L, lower), self.rhs)
         # var of the first 9: the squared columns of L^-1 (N^-1 = L^-T L^-1)
-        var = np.sum(solve_triangular(L, np.eye(self.n)[:, :9], lower=True) ** 2, axis=0)
-        self.estimate = GyroScaleEstimate(sym_from_params(x[:6]), np.sqrt(var[:6]), x[6:9].copy(), self.intervals)
+        cols = solve_triangular(L, np.eye(self.n)[:, :9], lower=True)
+        var = np.sum(cols**2, axis=0)
+        self.estimate = GyroScaleEstimate(sym_from_params(x[:6]), np.sqrt(var[:6]), x[6:9].copy(), self.intervals,
+                                          cols[:, :6].T @ cols[:, :6])
         return self.estimate
+
+    def centre_prior(self, params: np.ndarray, cov: np.ndarray) -> None:
+        """Start from a calibration carried from an earlier flight: the prior of S's 6 parameters centred on
+        ``params`` with covariance ``cov`` instead of zero +- the datasheet (before any frame)."""
+        if self.intervals:
+            raise RuntimeError("centre_prior: call it before the first frame")
+        W = np.linalg.inv(np.asarray(cov, dtype=np.float64))
+        self.N[:6, :6] = 0.5 * (W + W.T)
+        self.rhs[:6] = self.N[:6, :6] @ np.asarray(params, dtype=np.float64)
+        self.x[:6] = params

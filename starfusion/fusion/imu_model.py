@@ -18,10 +18,11 @@ import gtsam
 import numpy as np
 
 from starfusion.fusion.config import GYRO_CAL_EVERY, GYRO_CAL_TURN_SPAN_S, GYRO_SCALE_ERROR_FLOOR, FusionConfig
-from starfusion.fusion.gyro_calibration import GyroScaleCalibrator
+from starfusion.fusion.gyro_calibration import GyroScaleCalibrator, sym_from_params
 from starfusion.fusion.measurements.zenith_fix import gyro_rate_sigma
 from starfusion.fusion.preintegration import (ImuNoise, imu_params, ImuCursor, interval_params,
                                               manoeuvre_bias_step_var)
+from starfusion.errors import InputError
 from starfusion.fusion.types import FrameObservation
 from starfusion.timeutil import NS_PER_S
 
@@ -37,10 +38,31 @@ class ImuModel:
                                  config.max_imu_gap_s, warn)
         self.calibrator = _gyro_calibrator(config, imu, body_R_cam_nominal, self.noise) if config.calibrates_gyro else None
         self._walk = config.bias_walk_in_manoeuvres
+        # a gyro calibration carried from an earlier flight: applied from the first sample, the
+        # calibrator's prior centred on it; without a calibrator it stays as carried
+        self.carried_gyro = None if config.calibration is None else config.calibration.gyro_prior(config.gyro_stability_ppm * 1e-6)
+        if self.carried_gyro is not None:
+            params, cov = self.carried_gyro
+            if self.calibrator is not None:
+                self.calibrator.centre_prior(params, cov)
+            self.cursor.gyro_S = sym_from_params(params)
+            left = max(math.sqrt(float(np.trace(cov))), GYRO_SCALE_ERROR_FLOOR)
+            self.noise = dataclasses.replace(self.noise, gyro_scale_error=min(self._gyro_scale_error0, left))
         # the mean specific force of the first interval and of the last one accounted for
         self._f_ref_body: np.ndarray | None = None
         self._f_prev_body: np.ndarray | None = None
         self.bias_step_var: dict[int, np.ndarray] = {}  # keyframe -> its interval's bias-step variance
+
+    def extend(self, imu) -> None:
+        """The same stream with more samples after the last (live): the cursor walks the longer arrays.
+
+        Gyro calibration needs the whole flight's span up front, so a live stream runs without it."""
+        if self.calibrator is not None:
+            raise InputError("the gyro calibration needs the whole flight: run live IMU streams with gyro_calibration='off'")
+        t = np.asarray(imu.t_ns)
+        if len(t) < len(self.cursor.t) or (len(self.cursor.t) and t[len(self.cursor.t) - 1] != self.cursor.t[-1]):
+            raise InputError("ImuModel.extend: pass the same stream with samples added after its last one")
+        self.cursor.t, self.cursor.f, self.cursor.w = t, np.asarray(imu.accel_body_m_s2), np.asarray(imu.gyro_body_rad_s)
 
     @property
     def t_first_ns(self) -> int:

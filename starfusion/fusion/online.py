@@ -29,6 +29,7 @@ from starfusion import earth
 from starfusion.errors import InputError
 from starfusion.fusion.backends import FixedLagBackend, Isam2Backend
 from starfusion.fusion.batch import gauss_newton, rebuilt_graph
+from starfusion.fusion.calibration import NOMINAL_CHANGE_WARN_RAD
 from starfusion.fusion.config import (ATTITUDE_RATE_HALF_WINDOW_S, ATTITUDE_SIGMA_START_ARCSEC, BARO_MATCH_S, VA_EVERY,
                                       VA_WINDOW, FusionConfig)
 from starfusion.fusion.factors.baro_height import baro_height
@@ -48,6 +49,7 @@ from starfusion.fusion.measurements.zenith_fix import (STATE_COV_GYRO_BIAS, FixM
 from starfusion.fusion.preintegration import predict_state
 from starfusion.fusion.types import FrameObservation, FusionWarning, KeyframeState, KnownState, pose_cov_ecef
 from starfusion.fusion.variance import VarianceComponent, estimate_variance_component
+from starfusion.strapdown import so3_log
 from starfusion.timeutil import NS_PER_S
 
 
@@ -115,6 +117,18 @@ class OnlineEstimator:
         self._last_sigma_h = math.inf
         self._last_state_cov: np.ndarray | None = None  # the last keyframe's joint marginal (the prediction's)
         self._height_hold: float | None = None  # without a barometer: the start's height, held loosely
+        # the mount's start: identity +- mount_sigma_deg, or a calibration carried from an earlier flight
+        self.mount0, self.mount0_cov, self._mount_prior = np.eye(3), np.eye(3) * math.radians(config.mount_sigma_deg) ** 2, None
+        # and the accelerometer bias's: zero +- the turn-on, or the calibration's repeatable part
+        self._accel_prior = config.calibration.accel_bias_prior() if config.calibration is not None else None
+        self._b0 = np.zeros(6) if self._accel_prior is None else np.r_[self._accel_prior[0], np.zeros(3)]
+        if config.calibration is not None:
+            M0, cov, moved = config.calibration.mount_prior(self.R_bc0, math.radians(config.mount_stability_arcsec / 3600.0))
+            self.mount0, self.mount0_cov, self._mount_prior = M0, cov, (M0, cov)
+            if moved > NOMINAL_CHANGE_WARN_RAD:
+                self.warn(f"the calibration's nominal camera mount differs from this flight's by "
+                          f"{math.degrees(moved) * 3600:.0f} arcsec: its misalignment is taken against this flight's nominal "
+                          "(the same mount, surveyed again); a mount that was moved needs a new calibration")
 
     # -- the first keyframe --------------------------------------------------------------
 
@@ -125,15 +139,18 @@ class OnlineEstimator:
         was lost), with their sigmas. False if the frame cannot start the estimate (no IMU
         samples over its exposure, free fall).
         """
-        R = obs.ecef_R_cam @ self.R_bc0.T
-        zero_bias = gtsam.imuBias.ConstantBias()
+        R = obs.ecef_R_cam @ (self.R_bc0 if self._mount_prior is None else self.R_bc0 @ self.mount0).T
+        zero_bias = gtsam.imuBias.ConstantBias() if self._accel_prior is None else \
+            gtsam.imuBias.ConstantBias(self._b0[:3], self._b0[3:])
         m = self.imu.exposure_mean(obs)
         if m is None:
             return False
         b = self._baro_near(t_ns)
         h0 = b[0] if b is not None else 0.0
-        # rough fix: the vertical from the raw accelerometer (no bias, velocity or mount known yet)
-        p, g_mag, _ = fix_point(obs.ecef_R_cam, m[0], m[1], R, np.zeros(3), np.zeros(6), np.zeros(3), h0, self.R_bc0)
+        # rough fix: the vertical from the raw accelerometer (no velocity known yet; bias and mount the
+        # calibration's where one was carried, else none)
+        p, g_mag, _ = fix_point(obs.ecef_R_cam, m[0], m[1], R, np.zeros(3), self._b0, so3_log(self.mount0), h0,
+                                self.R_bc0)
         if g_mag < 1.0:
             return False
         v0, sv = np.zeros(3), self.cfg.initial_velocity_sigma_m_s
@@ -144,7 +161,8 @@ class OnlineEstimator:
         pose = gtsam.Pose3(gtsam.Rot3(R), p)
         if s is None:  # the raw fix is off by what it could not take out: bias, mount, velocity (the turn term)
             s = self._raw_fix_sigma_m(obs, m, pose, v0, sv)
-        graph, values, stamps, joint_cov = start_priors(t_ns, pose, v0, s, sv, self.imu.noise, self.cfg)
+        graph, values, stamps, joint_cov = start_priors(t_ns, pose, v0, s, sv, self.imu.noise, self.cfg,
+                                                        mount=self._mount_prior, accel_bias=self._accel_prior)
         self.graph.add_all(graph)  # the priors belong to the batch problem too
         self._last_sigma_h = s
         self._last_state_cov = joint_cov  # the first fix's prediction: the priors
@@ -153,7 +171,7 @@ class OnlineEstimator:
         g.frames[0] = obs
         g.frame_used = [True]
         g.frame_index = [frame_index]
-        self.current = _Working(pose, v0, zero_bias, np.eye(3), c=zero_bias)
+        self.current = _Working(pose, v0, zero_bias, self.mount0, c=zero_bias)
         self._add_frame_factors(0, obs, graph, gate=False)
         self.imu.calibrate(obs)
         self._add_baro(0, t_ns, graph)
@@ -166,12 +184,13 @@ class OnlineEstimator:
         """Per horizontal axis, the raw first fix's error from the start's own priors (``raw_fix_sigma_m``)."""
         R, p = pose.rotation().matrix(), np.asarray(pose.translation())
         fm = linearise_fix(obs.ecef_R_cam, obs.attitude_cov_cam_rad2, obs.exposure_s, m[0], m[1], R, p, v0,
-                           np.zeros(6), np.eye(3), self.R_bc0,
+                           self._b0, self.mount0, self.R_bc0,
                            gyro_noise_rad_s_rt_hz=self.imu.noise.gyro_noise_rad_s_rt_hz,
                            accel_noise_m_s2_rt_hz=self.imu.noise.accel_noise_m_s2_rt_hz,
                            vehicle_accel_var=self.fixes.vehicle_accel_var)
         assert fm is not None  # free fall was refused before
-        prior_cov = start_priors(obs.t_ns, pose, v0, 1.0, sv, self.imu.noise, self.cfg)[3]
+        prior_cov = start_priors(obs.t_ns, pose, v0, 1.0, sv, self.imu.noise, self.cfg, mount=self._mount_prior,
+                                 accel_bias=self._accel_prior)[3]
         return raw_fix_sigma_m(fm, R, prior_cov)
 
     # -- each later keyframe -------------------------------------------------------------
@@ -257,6 +276,11 @@ class OnlineEstimator:
         t_dropped = self.graph.rollback()
         if t_dropped is not None:
             self.speed.forget(t_dropped)  # the dropped frame's change of speed
+
+    @property
+    def state_cov(self) -> np.ndarray | None:
+        """The last keyframe's joint marginal of pose, velocity, bias and mount (18 x 18, GTSAM tangent order), or None."""
+        return self._last_state_cov
 
     def predicted_up_cam(self) -> np.ndarray:
         """The estimate's vertical in the camera frame (for the next frame's refraction): the local normal."""
@@ -462,7 +486,7 @@ class OnlineEstimator:
         try:
             return self.backend.marginal(M(k))
         except RuntimeError:  # e.g. already marginalised by the fixed-lag smoother
-            return np.eye(3) * math.radians(self.cfg.mount_sigma_deg) ** 2
+            return self.mount0_cov
 
     # -- the re-solve --------------------------------------------------------------------
 

@@ -9,6 +9,8 @@ import numpy as np
 
 from starfusion.errors import InputError
 from starfusion.fusion import batch
+from starfusion.fusion.calibration import (AccelBias, Calibration, GyroCalibration, accel_bias_split,
+                                           calibration_from_run, repeatable_part)
 from starfusion.fusion.config import FusionConfig
 from starfusion.fusion.online import OnlineEstimator
 from starfusion.fusion.preintegration import keyframe_times
@@ -55,7 +57,10 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
     _emit(on_state, est)
     remaining = inside[start + 1:]
     frame_at = {int(frame_t[i]): i for i in remaining}
-    kts = keyframe_times([int(frame_t[i]) for i in remaining], est.graph.t[0], t_imu1, config.keyframe_interval_s)
+    # the start's own time first: keyframe_times begins at the first time it is given, and the loop
+    # below takes the ones after it (without it, the frame after the start was never used)
+    kts = keyframe_times([est.graph.t[0]] + [int(frame_t[i]) for i in remaining], est.graph.t[0], t_imu1,
+                         config.keyframe_interval_s)
     used = 1
     for j, t in enumerate(kts[1:]):
         t = int(t)
@@ -80,12 +85,16 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
         if progress and j % 100 == 0:
             progress(f"fusion: {j + 1}/{len(kts) - 1} keyframes, {used} frames used")
     online = Trajectory.from_states("online", est.graph.states)
-    smoothed, mount, baro_off, va_smoothed = None, so3_log(est.current.M), 0.0, None
+    smoothed, mount, baro_off, va_smoothed, calibration = None, so3_log(est.current.M), 0.0, None, None
     if smooth:
         t2 = time.perf_counter()
-        smoothed, mount, baro_off, va_smoothed = batch.smooth(est.graph, est.fixes, est.imu, config, est.start_values(),
-                                                              est.warn)
+        smoothed, mount, baro_off, va_smoothed, marginals = batch.smooth(est.graph, est.fixes, est.imu, config,
+                                                                         est.start_values(), est.warn)
         timing["smooth_s"] = time.perf_counter() - t2
+        try:
+            calibration = _calibration(config, body_R_cam_nominal, marginals, est)
+        except InputError as exc:  # e.g. a marginal that is not positive definite: the trajectory stands
+            est.warn(f"no calibration from this flight ({exc})")
     return FusionResult(
         online=online, smoothed=smoothed, mount_misalignment_rad=mount, baro_offset_m=baro_off,
         warnings=tuple(est.warn.messages), timing_s=timing, frames_used=used, fixes_rejected=est.fixes_rejected,
@@ -93,7 +102,34 @@ def run_fusion(imu, frame_t_ns: Sequence[int], observe: FrameSource, body_R_cam_
         transport_factors=len(est.graph.transport_factor_index), trail_biases=tuple(est.graph.trail_biases),
         online_relinearisations=est.relinearisations,
         gyro_scale=est.imu.calibrator.solve() if est.imu.calibrator is not None else None,
-        vehicle_accel_online=est.vehicle_accel_online, vehicle_accel_smoothed=va_smoothed)
+        vehicle_accel_online=est.vehicle_accel_online, vehicle_accel_smoothed=va_smoothed, calibration=calibration)
+
+
+def _calibration(config: FusionConfig, body_R_cam_nominal: np.ndarray, marginals: batch.SmoothedCalibration,
+                 est: OnlineEstimator) -> Calibration:
+    """What the smoothed flight carries to the next one (``fusion.calibration``): the mount and the gyro's
+    scale/axis errors where estimated (the whole flight's, solved by the smoother; else as carried in, if
+    they were), the accelerometer bias's repeatable part (its estimate recorded beside it)."""
+    gyro, gyro_scale = None, est.imu.calibrator.estimate if est.imu.calibrator is not None else None
+    if gyro_scale is not None and gyro_scale.cov is not None:
+        gyro = GyroCalibration(params=gyro_scale.params, cov=0.5 * (gyro_scale.cov + gyro_scale.cov.T),
+                               intervals=gyro_scale.intervals)
+    elif est.imu.carried_gyro is not None:
+        gyro = GyroCalibration(params=est.imu.carried_gyro[0], cov=est.imu.carried_gyro[1],
+                               intervals=config.calibration.gyro.intervals)
+    # the accelerometer bias's repeatable part, from its prior before this flight (the datasheet's or as carried)
+    sigma_repeatable, rest = accel_bias_split(config.imu_grade)
+    carried = config.calibration.accel_bias if config.calibration is not None else None
+    prior = (np.zeros(3), np.diag(sigma_repeatable**2)) if carried is None else \
+        (carried.repeatable_m_s2, carried.repeatable_cov_m2_s4)
+    b_cov = 0.5 * (marginals.accel_bias_cov_m2_s4 + marginals.accel_bias_cov_m2_s4.T)
+    r, r_cov = repeatable_part(marginals.accel_bias_m_s2, b_cov, *prior, rest)
+    accel = AccelBias(estimate_m_s2=marginals.accel_bias_m_s2, estimate_cov_m2_s4=b_cov, repeatable_m_s2=r,
+                      repeatable_cov_m2_s4=r_cov, model=config.bias_model)
+    return calibration_from_run(imu_grade=config.imu_grade, bias_model=config.bias_model,
+                                body_R_cam_nominal=body_R_cam_nominal, mount_rad=marginals.mount_rad,
+                                mount_cov_rad2=marginals.mount_cov_rad2, gyro=gyro, accel_bias=accel,
+                                t_first_ns=est.graph.t[0], t_last_ns=est.graph.t[-1], carried=config.calibration)
 
 
 def _start(est: OnlineEstimator, inside: list[int], frame_t: np.ndarray, observe: FrameSource, known_start,

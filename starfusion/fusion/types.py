@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Callable, Sequence
 import numpy as np
 
 if TYPE_CHECKING:
+    from starfusion.fusion.calibration import Calibration
     from starfusion.fusion.gyro_calibration import GyroScaleEstimate
     from starfusion.fusion.variance import VarianceComponent
 
@@ -158,6 +159,8 @@ class FusionResult:
     # the unmodelled vehicle acceleration estimated from the fixes' residuals (None: not estimated)
     vehicle_accel_online: "VarianceComponent | None" = None
     vehicle_accel_smoothed: "VarianceComponent | None" = None
+    # what the smoothed flight carries to the next one of its airframe (None: not smoothed)
+    calibration: "Calibration | None" = None
 
     @property
     def trails_used(self) -> int:

@@ -297,12 +297,16 @@ def synthesize_imu(
     gravity: earth.GravityModel = earth.GravityModel(),
     vibration: VibrationModel | None = None,
     duration_s: float | None = None,
+    repeatable_rng: np.random.Generator | None = None,
 ) -> ImuSamples:
     """IMU samples at ``rate_hz`` from t = 0 to ``duration_s`` (default: the whole trajectory).
 
     Sample k is at ``k / rate_hz`` s. Deterministic for the state of ``rng``
     (draws: turn-on biases, scale factors, misalignments, bias instability,
-    white noise, vibration; in that order).
+    white noise, vibration; in that order). repeatable_rng: the unit's repeatable
+    errors (scale factors, then axis misalignments, accelerometer first) drawn from
+    it instead, the same on every flight of one IMU; ``rng`` makes the same draws
+    either way, so the turn-on biases and noise do not change with it.
     """
     g = imu_grade(grade)
     if not isinstance(rng, np.random.Generator):
@@ -327,6 +331,13 @@ def synthesize_imu(
     mis = g.axis_misalignment_deg * _DEG
     acc_m = _misalignment(rng, mis)
     gyr_m = _misalignment(rng, mis)
+    if repeatable_rng is not None:
+        if not isinstance(repeatable_rng, np.random.Generator):
+            raise InputError("repeatable_rng must be a numpy Generator (or None: drawn from rng)")
+        acc_sf = repeatable_rng.standard_normal(3) * g.accel_scale_factor_ppm * 1e-6
+        gyr_sf = repeatable_rng.standard_normal(3) * g.gyro_scale_factor_ppm * 1e-6
+        acc_m = _misalignment(repeatable_rng, mis)
+        gyr_m = _misalignment(repeatable_rng, mis)
     dt = 1.0 / rate
     acc_bias = acc_b0 + _gauss_markov(rng, n, dt, g.accel_bias_instability_m_s2, g.bias_correlation_time_s)
     gyr_bias = gyr_b0 + _gauss_markov(rng, n, dt, g.gyro_bias_instability_rad_s, g.bias_correlation_time_s)

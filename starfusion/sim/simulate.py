@@ -49,6 +49,12 @@ class SimulationConfig:
     the true geodetic height, offset(t) a weather/QNH offset in m drawn once
     per flight from N(0, baro_offset_sigma_m) that drifts as a random walk of
     baro_drift_m_per_h per sqrt(hour), noise white with baro_noise_pa 1-sigma.
+    airframe_seed: what belongs to the airframe rather than the flight, drawn from this seed
+    instead of ``seed`` (None, the default: from ``seed``, as before): the camera mount's
+    misalignment (``camera_misalignment_deg`` per axis) and the IMU's repeatable errors (scale
+    factors and axis misalignments of both triads). Two flights with one airframe_seed and
+    different seeds are two flights of one airframe: the turn-on biases (a new power cycle),
+    the noise and the route differ.
     """
 
     profile: str = "fixed_wing"
@@ -82,6 +88,7 @@ class SimulationConfig:
     compression: str = "zstd"
     seed: int = 1
     workers: int = 2
+    airframe_seed: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("duration_s", "imu_rate_hz", "exposure_s", "gnss_rate_hz", "truth_rate_hz"):
@@ -111,6 +118,9 @@ class SimulationConfig:
                 raise InputError(f"cloud gap ({start}, {dur}): pass start_s >= 0 and duration_s > 0")
         if int(self.workers) < 1:
             raise InputError(f"workers={self.workers}: pass 1 or more")
+        if self.airframe_seed is not None and (isinstance(self.airframe_seed, bool) or not isinstance(self.airframe_seed, int)
+                                               or self.airframe_seed < 0):
+            raise InputError(f"airframe_seed={self.airframe_seed!r}: pass a whole number >= 0, or None (from seed)")
 
 
 @dataclass(frozen=True)
@@ -309,7 +319,12 @@ def simulate_flight(config: SimulationConfig, path: str | os.PathLike, *, progre
     traj = make_trajectory(cfg.profile, cfg.duration_s, cfg.start_latitude_deg, cfg.start_longitude_deg,
                            cfg.start_heading_deg, cfg.seed, t0_utc_ns=cfg.start_utc_ns, start_height_m=cfg.start_height_m,
                            turbulence_m_s2=cfg.turbulence_m_s2, turbulence=cfg.turbulence)
-    imu = synthesize_imu(traj, cfg.imu_rate_hz, cfg.imu_grade, np.random.default_rng(ss_imu), gravity=gravity)
+    repeatable = None
+    if cfg.airframe_seed is not None:  # the airframe's own streams: its IMU's repeatable errors, its mount
+        ss_air_imu, ss_mount = np.random.SeedSequence(cfg.airframe_seed).spawn(2)
+        repeatable = np.random.default_rng(ss_air_imu)
+    imu = synthesize_imu(traj, cfg.imu_rate_hz, cfg.imu_grade, np.random.default_rng(ss_imu), gravity=gravity,
+                         repeatable_rng=repeatable)
     mount = camera_mount(np.random.default_rng(ss_mount), cfg.camera_misalignment_deg)
     camera, sensor = camera_for(cfg.binning, cfg.readout_time_s)
 
@@ -334,7 +349,8 @@ def simulate_flight(config: SimulationConfig, path: str | os.PathLike, *, progre
     def ns(t_s):
         return t0 + np.round(np.asarray(t_s) * NS_PER_S).astype(np.int64)
 
-    meta = {k: v for k, v in asdict(cfg).items()}
+    # airframe_seed only where given: a default flight's metadata is as it was
+    meta = {k: v for k, v in asdict(cfg).items() if not (k == "airframe_seed" and v is None)}
     with FlightLogWriter(path, frame_format=cfg.frame_format, compression=cfg.compression,
                          metadata={"simulation": meta}) as log:
         from starfusion.strapdown import quat_wxyz_from_matrix

@@ -25,10 +25,26 @@ def turn_on_sigmas(noise: ImuNoise) -> np.ndarray:
     return np.r_[np.full(3, noise.accel_turn_on_sigma_m_s2), np.full(3, noise.gyro_turn_on_sigma_rad_s)]
 
 
-def turn_on_prior(key: int, noise: ImuNoise) -> gtsam.PriorFactorConstantBias:
-    """Zero bias +- the grade's turn-on sigmas: on B(0), or on C(0) in the Gauss-Markov model."""
-    return gtsam.PriorFactorConstantBias(key, gtsam.imuBias.ConstantBias(),
-                                         gtsam.noiseModel.Diagonal.Sigmas(turn_on_sigmas(noise)))
+def turn_on_prior(key: int, noise: ImuNoise, accel: tuple[np.ndarray, np.ndarray] | None = None
+                  ) -> gtsam.PriorFactorConstantBias:
+    """Zero bias +- the grade's turn-on sigmas: on B(0), or on C(0) in the Gauss-Markov model.
+
+    accel: (mean, 3x3 covariance) of the accelerometer's part instead, from a calibration carried
+    from an earlier flight (``Calibration.accel_bias_prior``); the gyro's stays the grade's.
+    """
+    if accel is None:
+        return gtsam.PriorFactorConstantBias(key, gtsam.imuBias.ConstantBias(),
+                                             gtsam.noiseModel.Diagonal.Sigmas(turn_on_sigmas(noise)))
+    return gtsam.PriorFactorConstantBias(key, gtsam.imuBias.ConstantBias(np.asarray(accel[0], dtype=np.float64), np.zeros(3)),
+                                         gtsam.noiseModel.Gaussian.Covariance(turn_on_cov(noise, accel)))
+
+
+def turn_on_cov(noise: ImuNoise, accel: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """The turn-on prior's 6x6 covariance (accelerometer, gyro), ``turn_on_prior``'s."""
+    cov = np.diag(turn_on_sigmas(noise) ** 2)
+    if accel is not None:
+        cov[:3, :3] = np.asarray(accel[1], dtype=np.float64)
+    return cov
 
 
 def gauss_markov_pull(k: int, noise: ImuNoise, dt_s: float, first: bool) -> gtsam.BetweenFactorConstantBias:
@@ -50,4 +66,4 @@ def is_gauss_markov(noise: ImuNoise) -> bool:
     return noise.bias_correlation_time_s > 0 and noise.accel_bias_gm_sigma_m_s2 > 0 and noise.gyro_bias_gm_sigma_rad_s > 0
 
 
-__all__ = ["bias_mean_link", "gauss_markov_pull", "is_gauss_markov", "turn_on_prior", "turn_on_sigmas"]
+__all__ = ["bias_mean_link", "gauss_markov_pull", "is_gauss_markov", "turn_on_cov", "turn_on_prior", "turn_on_sigmas"]
