@@ -12,12 +12,12 @@ flights"). What is carried, and why:
   bias and, folded in at 1 g, the unit's scale factor and axis misalignment (their sum is its
   prior: ``ImuNoise.accel_turn_on_sigma_m_s2``). The turn-on bias is drawn anew at each power
   cycle (docs/sensors.md, "accel turn-on bias": 10 mg consumer MEMS, 1 mg tactical, 25 ug
-  navigation); the axis misalignment times g is a property of the unit, the same each flight
-  (0.05 deg: 0.87 mg, on every grade). The flight's bias estimate b says how much of both there
-  were together; the repeatable part r is what it says about the second, by the two parts'
-  priors (``repeatable_part``): of a tactical unit's estimate about half is carried, of a
-  navigation unit's nearly all, of a consumer unit's a quarter. The next flight's bias prior is r
-  with its covariance plus the turn-on's;
+  navigation); the axis misalignment times g (x, y: 0.05 deg, 0.87 mg on every grade) and the
+  scale factor times g (z) are the unit's, the same each flight (``accel_bias_split``). The
+  flight's bias estimate b says how much of both there were together; the repeatable part r is
+  what it says about the second, by the two parts' priors (``repeatable_part``): on x and y 89 %
+  of a navigation unit's estimate is carried, 32 % of a tactical unit's, 0.6 % of a consumer
+  unit's. The next flight's bias prior is r with its covariance plus the rest of the grade's;
 - the gyro's scale factors and symmetric axis errors (``gyro_calibration.GyroScaleEstimate``), when
   the flight estimated them, with their 6x6 covariance, widened by ``gyro_stability_ppm``;
 - the camera's rolling-shutter line time, when the flight's camera_info gave one.

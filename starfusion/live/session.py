@@ -240,9 +240,13 @@ class LiveSession:
             with self._est_lock:
                 n_done = len(self.est.done)
                 n_states = len(self.est.est.graph.states) if self.est.started else 0
-                self.est.advance()
-                if self._finishing:
-                    self.est.finish()
+                try:
+                    self.est.advance()
+                    if self._finishing:
+                        self.est.finish()
+                except Exception as exc:  # a session goes on: say it, forget the frame, keep the IMU
+                    self.report.events.append(f"estimator: {type(exc).__name__}: {exc}")
+                    self.say(f"estimator error ({type(exc).__name__}: {exc}); the session goes on")
                 states = self.est.est.graph.states[n_states:] if self.est.started else []
                 new_done = self.est.done[n_done:]
                 self._snapshot = self.est.snapshot()
@@ -255,8 +259,6 @@ class LiveSession:
                 if self._refused_in_a_row == REFUSED_IN_A_ROW_WARN:
                     self.say(f"{REFUSED_IN_A_ROW_WARN} frames refused in a row (last: {d.reason}): dead reckoning, "
                              "the sigmas grow")
-                if d.outcome == "dropped":
-                    self.say(f"frame at t={d.t_ns} ns dropped: the estimator is behind")
             for s in states:
                 self.rec.state(s)
             self.report.states += len(states)
@@ -273,7 +275,10 @@ class LiveSession:
                 time.sleep(delay)
             else:
                 next_t = time.monotonic()
-            state = self._state_now()
+            try:
+                state = self._state_now()
+            except Exception as exc:  # never a confident position from a failed propagation
+                state = LiveState(self.clock(), False, reason=f"the output could not be computed ({exc})")
             for sink in self.sinks:
                 try:
                     sink.send(state)
