@@ -261,8 +261,8 @@ def test_smoothed_flight_reports_its_calibration_with_marginal_sigmas(first_flig
 def test_second_flight_of_the_airframe_starts_from_the_calibration(first_flight_calibration, tmp_path):
     """The second flight's mount prior is centred on the first flight's estimate; before its first turn
     its online error is what the calibration leaves, not the single fixes' (navigation grade: the
-    turn-on bias is 25 ug, ~160 m, so the error before the turn is the mount's 0.1 deg and the
-    accelerometer's 0.05 deg axis misalignment x g: ~10 km without the calibration)."""
+    turn-on bias is 25 ug, ~160 m, so the error before the turn is the mount's tilt and the
+    accelerometer's axis misalignment x g: 20 km on this airframe without the calibration, 3 km with)."""
     import gtsam
     from gtsam.symbol_shorthand import M
 
